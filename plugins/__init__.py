@@ -1,0 +1,1 @@
+"""The vehicle side: pose in, setpoints out; chosen by URL scheme (see base.py)."""

@@ -1,0 +1,1 @@
+"""The pure core: no clock, no socket, no logging, no asyncio. Time is an argument."""

@@ -1,0 +1,1 @@
+"""Gamma exchange between drones; chosen by URL scheme (see base.py)."""
