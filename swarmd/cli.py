@@ -26,6 +26,39 @@ _GROUPS = (
 EXIT_ERROR = 2
 
 
+def configure_logging(level: str = "info") -> None:
+    """structlog, once: a console renderer on a TTY, JSON lines otherwise (journald, Docker).
+
+    Log events also go to every sink in :data:`swarmd.logsink.SINKS` (the daemon's recorder).
+    """
+    import logging
+
+    import structlog
+
+    from swarmd.logsink import forward_to_sinks
+
+    lvl = logging.getLevelNamesMapping().get(level.upper())
+    if lvl is None:
+        raise SwarmdError(f"unknown log level {level!r} (debug, info, warning, error)")
+    renderer: structlog.typing.Processor
+    if sys.stderr.isatty():
+        renderer = structlog.dev.ConsoleRenderer()
+    else:
+        renderer = structlog.processors.JSONRenderer()
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            forward_to_sinks,
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(lvl),
+        logger_factory=structlog.PrintLoggerFactory(sys.stderr),
+        cache_logger_on_first_use=False,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="swarmd",

@@ -1,0 +1,515 @@
+"""The daemon: one per drone, its coroutines in one TaskGroup (DESIGN.md "The coroutines").
+
+    position intake   vehicle.poses()  -> latest pose
+    gamma intake      transport        -> decode, validate -> neighbour table
+    tick              absolute deadlines: latest pose + fresh neighbours -> law -> setpoint, gamma
+    setpoint output   newest setpoint  -> vehicle.send_setpoint
+    gamma output      newest gamma     -> encode -> transport.send
+    control           Unix socket      -> mode machine -> reply
+    recorder          every one of the above -> MCAP, flushed at least every second
+    vehicle           the plugin's own work (physics, heartbeats, reconnection)
+
+The tick never awaits I/O: intake tasks only replace "latest" values and the output tasks are
+woken by events. A slow or dead transport or vehicle degrades (neighbours expire, the pose goes
+stale) but never stalls the tick. SIGTERM/SIGINT set the stop event; cancellation does the rest,
+the MCAP file is finished under a timeout, and a second signal exits at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from swarmd import __version__
+from swarmd.clock import Clock
+from swarmd.config import Config, config_to_toml
+from swarmd.control import failure, serve_unix
+from swarmd.core.law import Gains, LawState, initial_state, step
+from swarmd.core.mission import Mission, load_mission
+from swarmd.core.modes import ExitCode, Mode, Reply, Service, request
+from swarmd.core.neighbours import ACCEPTED, NeighbourEvent, NeighbourTable
+from swarmd.errors import ConfigError, WireError
+from swarmd.plugins.base import Pose, Setpoint, Vehicle, VehicleContext, open_vehicle
+from swarmd.logsink import SINKS
+from swarmd.recorder import Recorder, structlog_to_recorder
+from swarmd.transports.base import Transport, TransportContext, open_transport
+from swarmd.wire import Codec, GammaMessage, load_key
+
+log = structlog.get_logger("swarmd.daemon")
+
+LATE_FRACTION = 0.25  # a tick more than this fraction of a period late counts as late
+STATUS_INTERVAL_S = 1.0
+CLOSE_TIMEOUT_S = 5.0
+
+
+class ShutdownRequested(Exception):  # noqa: N818 - it is a request, not an error
+    """Raised inside the TaskGroup when a stop signal arrived."""
+
+
+@dataclass
+class TickStats:
+    ticks: int = 0
+    late: int = 0
+    skipped: int = 0
+    max_lateness_s: float = 0.0
+    last_lateness_s: float = 0.0
+
+
+@dataclass
+class Counters:
+    rx_frames: int = 0
+    rx_accepted: int = 0
+    tx_frames: int = 0
+    poses: int = 0
+    setpoints: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+
+def law_gains(cfg: Config) -> Gains:
+    law = cfg.law
+
+    def opt(v: float) -> float | None:
+        return v if math.isfinite(v) else None
+
+    return Gains(a=law.a, b=law.b, k_alpha=law.k_alpha, eps=law.eps, gamma_dot_d=law.gamma_dot_d,
+                 gamma_dot_min=opt(law.gamma_dot_min), gamma_dot_max=opt(law.gamma_dot_max),
+                 gamma_ddot_max=opt(law.gamma_ddot_max))
+
+
+def recording_path(cfg: Config, clock: Clock) -> Path:
+    start = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.wall()))
+    return cfg.resolve_path(cfg.recording.path.replace("{start}", start))
+
+
+class Daemon:
+    """One drone's daemon. ``run()`` returns when stopped; everything it opens it closes."""
+
+    def __init__(self, cfg: Config, *, mission: Mission | None = None,
+                 clock: Clock | None = None) -> None:
+        self.cfg = cfg
+        self.clock = clock or Clock(cfg.tick.time_scale, cfg.tick.time_anchor or None)
+        mpath = cfg.resolve_path(cfg.drone.mission)
+        self.mission = mission or load_mission(mpath)
+        self.plan = self.mission.drone(cfg.drone.id)
+        self.traj = self.plan.trajectory
+        self.mission_id = cfg.drone.mission_id or self.mission.name or mpath.stem
+        roster = frozenset(cfg.transport.roster or self.mission.ids)
+        if cfg.drone.id not in roster:
+            roster = roster | {cfg.drone.id}
+        key = load_key(cfg.resolve_path(cfg.transport.key_file)) if cfg.transport.key_file \
+            else None
+        self.codec = Codec(cfg.drone.id, self.mission_id, key=key, roster=roster)
+        allowed = frozenset(cfg.transport.neighbours) if cfg.transport.neighbours else None
+        self.table = NeighbourTable(cfg.neighbours.expiry_s, predict=cfg.neighbours.predict,
+                                    allowed=allowed)
+        self.gains = law_gains(cfg)
+        self.period = 1.0 / cfg.tick.rate_hz
+        self.lead_s = cfg.tick.lead_ticks * self.period
+        self.epoch = time.time_ns()
+        self.seq = 0
+        self.mode = Mode.IDLE
+        self.state: LawState = initial_state(self.gains)
+        self.last_step: float | None = None
+        self.pose: Pose | None = None
+        self.setpoint: Setpoint | None = None
+        self.hold: Setpoint | None = None
+        self.pending: tuple[Service, float, str] | None = None
+        self.arrived_wall: float | None = None
+        self.tick_stats = TickStats()
+        self.counters = Counters()
+        self.stop = asyncio.Event()
+        self._sp_ready = asyncio.Event()
+        self._tx_ready = asyncio.Event()
+        self._tx_msg: GammaMessage | None = None
+        self._signals = 0
+        self.transport: Transport | None = None
+        self.vehicle: Vehicle | None = None
+        self.recorder: Recorder | None = None
+        self.ready = asyncio.Event()
+        self.socket_path = Path(cfg.control.socket.replace("{drone}", cfg.drone.id))
+        self._autostart_done = not cfg.control.autostart
+
+    # ----------------------------------------------------------------- recording helpers
+    def _rec(self, channel: str, payload: dict[str, Any]) -> None:
+        if self.recorder is not None:
+            self.recorder.record(channel, self.clock.wall_ns(), payload)
+
+    def _rec_event(self, ev: NeighbourEvent, now: float) -> None:
+        log.info("neighbour_" + ev.kind, peer=ev.peer, gamma=round(ev.gamma, 3),
+                 age_s=round(ev.age_s, 3))
+        self._rec("/neighbours", {"event": ev.kind, "peer": ev.peer, "epoch": ev.epoch,
+                                  "gamma": ev.gamma, "age_s": ev.age_s, "mono": now})
+
+    def _set_mode(self, mode: Mode, reason: str) -> None:
+        if mode is self.mode:
+            return
+        prev = self.mode
+        self.mode = mode
+        log.info("mode_changed", mode=mode.label, previous=prev.label, reason=reason,
+                 gamma=round(self.state.gamma, 3))
+        self._rec("/mode", {"mode": mode.label, "previous": prev.label, "reason": reason,
+                            "gamma": self.state.gamma})
+
+    # ----------------------------------------------------------------- control
+    def _start_failure(self, service: Service) -> str | None:
+        now = self.clock.monotonic()
+        if self.pose is None:
+            return "no position from the vehicle yet"
+        age = now - self.pose.t_mono
+        if age > self.cfg.vehicle.pose_timeout_s:
+            return f"the last position is {age:.2f} s old (limit {self.cfg.vehicle.pose_timeout_s} s)"
+        if self.vehicle is not None:
+            why = self.vehicle.ready_reason()
+            if why:
+                return f"vehicle not ready: {why}"
+        if self.mode is Mode.IDLE:
+            s = self.traj.start
+            dist = math.dist((self.pose.x, self.pose.y, self.pose.z), (s.x, s.y, s.z))
+            limit = self.cfg.safety.max_start_distance_m
+            if dist > limit:
+                return (f"the drone is {dist:.2f} m from its trajectory's start "
+                        f"(limit safety.max_start_distance_m = {limit} m)")
+        return None
+
+    def apply(self, service: Service, start: bool, source: str) -> Reply:
+        """Apply one service call now (used by control and by scheduled starts)."""
+        fail = self._start_failure(service) if start else None
+        reply = request(self.mode, service, start, fail)
+        if reply.restart:
+            self.state = initial_state(self.gains)
+            self.last_step = None
+            self.arrived_wall = None
+            if self.vehicle is not None:
+                self.vehicle.mission_started(self.clock.monotonic())
+        if not start:
+            self.pending = None
+        self._set_mode(reply.mode, f"{'start' if start else 'stop'} {service.value} ({source})")
+        return reply
+
+    async def handle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The control handler: start/stop/status/disturb."""
+        op = req["op"]
+        if op == "status":
+            return self.status()
+        if op == "disturb":
+            if self.vehicle is None:
+                return failure("no vehicle")
+            out = self.vehicle.control(req)
+            self._rec("/control", {"request": req, "reply": out, "source": "socket"})
+            return out
+        service = Service(req["service"])
+        start = op == "start"
+        at = req.get("at")
+        if start and at is not None and at > self.clock.wall():
+            fail = self._start_failure(service)
+            if fail:
+                out = failure(fail)
+            else:
+                self.pending = (service, float(at), "scheduled")
+                out = {"success": True, "exit_code": int(ExitCode.SUCCESS),
+                       "reason": f"{service.value} scheduled at {at:.3f}", "mode": self.mode.label}
+        else:
+            r = self.apply(service, start, "socket")
+            out = {"success": r.success, "exit_code": int(r.exit_code), "reason": r.reason,
+                   "mode": r.mode.label}
+        log.info("control_request", op=op, service=service.value, at=at, **out)
+        self._rec("/control", {"request": req, "reply": out, "source": "socket"})
+        return out
+
+    def status(self) -> dict[str, Any]:
+        now = self.clock.monotonic()
+        tx = self.transport.stats.as_dict() if self.transport is not None else {}
+        return {
+            "success": True, "exit_code": int(ExitCode.SUCCESS),
+            "drone": self.cfg.drone.id, "mission": self.mission_id, "version": __version__,
+            "mode": self.mode.label, "gamma": self.state.gamma,
+            "gamma_dot": self.state.gamma_dot, "gamma_ddot": self.state.gamma_ddot,
+            "mission_duration_s": self.traj.duration, "arrived_wall": self.arrived_wall,
+            "pending_start": None if self.pending is None else
+            {"service": self.pending[0].value, "at": self.pending[1]},
+            "neighbours": self.table.snapshot(now),
+            "pose_age_s": None if self.pose is None else now - self.pose.t_mono,
+            "vehicle": self.vehicle.state.as_dict() if self.vehicle is not None else {},
+            "transport": tx,
+            "ticks": {"count": self.tick_stats.ticks, "late": self.tick_stats.late,
+                      "skipped": self.tick_stats.skipped,
+                      "max_lateness_s": self.tick_stats.max_lateness_s},
+            "counters": {"rx_frames": self.counters.rx_frames,
+                         "rx_accepted": self.counters.rx_accepted,
+                         "tx_frames": self.counters.tx_frames, "poses": self.counters.poses,
+                         "setpoints": self.counters.setpoints,
+                         "rejected": dict(self.counters.rejected)},
+            "time_scale": self.clock.scale,
+        }
+
+    # ----------------------------------------------------------------- the tick
+    def tick(self, now: float, lateness: float) -> None:
+        """One tick; synchronous, never awaits."""
+        gammas, events = self.table.collect(now)
+        for ev in events:
+            self._rec_event(ev, now)
+        if self.pending is not None and self.clock.wall() >= self.pending[1]:
+            service, _, source = self.pending
+            self.pending = None
+            r = self.apply(service, True, source)
+            self._rec("/control", {"request": {"op": "start", "service": service.value},
+                                   "reply": {"success": r.success, "exit_code": int(r.exit_code),
+                                             "reason": r.reason}, "source": source})
+        if not self._autostart_done and self.pose is not None:
+            self._autostart()
+        mode = self.mode
+        st = self.state
+        alpha = nterm = ex = ey = ez = ep = 0.0
+        if mode is not Mode.IDLE and self.pose is not None:
+            dt = 0.0 if self.last_step is None else now - self.last_step
+            self.last_step = now
+            p = self.pose
+            r = step(self.traj, st, self.gains, dt, p.x, p.y, p.z, gammas,
+                     mode is Mode.CONSENSUS, self.lead_s)
+            self.state = st = r.state
+            alpha, nterm, ex, ey, ez, ep = r.alpha, r.neighbour_term, r.ex, r.ey, r.ez, r.e_p
+            self.setpoint = Setpoint(r.x, r.y, r.z, r.yaw, r.vx, r.vy, r.vz, r.yaw_rate)
+            self._sp_ready.set()
+            if mode is Mode.CONSENSUS:
+                self.seq += 1
+                self._tx_msg = GammaMessage(self.cfg.drone.id, self.mission_id, self.epoch,
+                                            self.seq, self.clock.wall(), st.gamma, st.gamma_dot,
+                                            int(mode))
+                self._tx_ready.set()
+            if r.done:
+                self.arrived_wall = self.clock.wall()
+                self.hold = Setpoint(r.x, r.y, r.z, r.yaw, 0.0, 0.0, 0.0, 0.0)
+                self._set_mode(Mode.IDLE, "mission accomplished")
+                log.info("mission_accomplished", gamma=st.gamma)
+                if self.cfg.safety.exit_when_done:
+                    asyncio.get_running_loop().call_later(
+                        self.clock.to_real_delay(1.0), self.stop.set)
+        elif self.hold is not None:
+            self.setpoint = self.hold
+            self._sp_ready.set()
+        ts = self.tick_stats
+        ts.ticks += 1
+        ts.last_lateness_s = lateness
+        if lateness > ts.max_lateness_s:
+            ts.max_lateness_s = lateness
+        late = lateness > LATE_FRACTION * self.period
+        if late:
+            ts.late += 1
+        self._rec("/tick", {"seq": ts.ticks, "mono": now, "gamma": st.gamma,
+                            "gamma_dot": st.gamma_dot, "gamma_ddot": st.gamma_ddot,
+                            "alpha": alpha, "neighbour_term": nterm, "e_p": ep, "ex": ex,
+                            "ey": ey, "ez": ez, "lateness_s": lateness, "late": late,
+                            "skipped": ts.skipped, "mode": int(mode), "neighbours": len(gammas)})
+
+    def _autostart(self) -> None:
+        self._autostart_done = True
+        service = Service(self.cfg.control.autostart)
+        at = self.cfg.control.autostart_at
+        if at and at > self.clock.wall():
+            self.pending = (service, at, "autostart")
+            log.info("autostart_scheduled", service=service.value, at=at)
+        else:
+            r = self.apply(service, True, "autostart")
+            if not r.success:
+                log.error("autostart_failed", reason=r.reason)
+
+    async def _tick_loop(self) -> None:
+        period = self.period
+        clock = self.clock
+        t0 = clock.monotonic()
+        k = 0
+        while True:
+            deadline = t0 + k * period
+            await clock.sleep_until(deadline)
+            now = clock.monotonic()
+            lateness = now - deadline
+            if lateness >= period:
+                missed = int(lateness // period)
+                k += missed
+                self.tick_stats.skipped += missed
+                lateness -= missed * period
+                log.warning("ticks_skipped", count=missed)
+            self.tick(now, lateness)
+            k += 1
+
+    # ----------------------------------------------------------------- I/O coroutines
+    async def _position_intake(self, vehicle: Vehicle) -> None:
+        async for pose in vehicle.poses():
+            self.pose = pose
+            self.counters.poses += 1
+            self._rec("/pose", {"x": pose.x, "y": pose.y, "z": pose.z, "yaw": pose.yaw,
+                                "frame": self.mission.frame})
+
+    async def _gamma_intake(self, transport: Transport) -> None:
+        codec = self.codec
+        clock = self.clock
+        c = self.counters
+        async for frame in transport:
+            now = clock.monotonic()
+            c.rx_frames += 1
+            try:
+                msg = codec.decode(frame)
+            except WireError as exc:
+                c.reject(exc.reason)
+                self._rec("/rejected", {"reason": exc.reason, "size": len(frame),
+                                        "source": "transport"})
+                continue
+            reason, ev = self.table.update(msg.sender, msg.epoch, msg.seq, msg.gamma,
+                                           msg.gamma_dot, now, msg.sent_at, msg.mode)
+            if reason == ACCEPTED:
+                c.rx_accepted += 1
+            else:
+                c.reject(reason)
+            self._rec("/gamma/rx", {"sender": msg.sender, "epoch": msg.epoch, "seq": msg.seq,
+                                    "sent_at": msg.sent_at, "gamma": msg.gamma,
+                                    "gamma_dot": msg.gamma_dot, "mode": msg.mode,
+                                    "recv_mono": now, "age_s": clock.wall() - msg.sent_at,
+                                    "accepted": reason == ACCEPTED, "reason": reason})
+            if ev is not None:
+                self._rec_event(ev, now)
+
+    async def _setpoint_output(self, vehicle: Vehicle) -> None:
+        while True:
+            await self._sp_ready.wait()
+            self._sp_ready.clear()
+            sp = self.setpoint
+            if sp is None:
+                continue
+            vehicle.send_setpoint(sp)
+            self.counters.setpoints += 1
+            self._rec("/setpoint", {"x": sp.x, "y": sp.y, "z": sp.z, "yaw": sp.yaw,
+                                    "vx": sp.vx, "vy": sp.vy, "vz": sp.vz,
+                                    "yaw_rate": sp.yaw_rate, "bounded": False, "reason": "",
+                                    "frame": self.mission.frame})
+
+    async def _gamma_output(self, transport: Transport) -> None:
+        codec = self.codec
+        while True:
+            await self._tx_ready.wait()
+            self._tx_ready.clear()
+            msg = self._tx_msg
+            if msg is None:
+                continue
+            transport.send(codec.encode(msg))
+            self.counters.tx_frames += 1
+            self._rec("/gamma/tx", {"sender": msg.sender, "mission": msg.mission,
+                                    "epoch": msg.epoch, "seq": msg.seq, "sent_at": msg.sent_at,
+                                    "gamma": msg.gamma, "gamma_dot": msg.gamma_dot,
+                                    "mode": msg.mode})
+
+    async def _status_loop(self) -> None:
+        while True:
+            await self.clock.sleep(STATUS_INTERVAL_S)
+            tx = self.transport.stats if self.transport is not None else None
+            self._rec("/status", {
+                "sent": tx.sent if tx else 0, "received": tx.received if tx else 0,
+                "dropped": tx.dropped if tx else 0, "rejected": dict(self.counters.rejected),
+                "late_ticks": self.tick_stats.late, "skipped_ticks": self.tick_stats.skipped})
+            if self.vehicle is not None:
+                age = None if self.pose is None else self.clock.monotonic() - self.pose.t_mono
+                self._rec("/vehicle", {**self.vehicle.state.as_dict(), "pose_age_s": age})
+
+    async def _wait_stop(self) -> None:
+        await self.stop.wait()
+        raise ShutdownRequested
+
+    # ----------------------------------------------------------------- life cycle
+    def _on_signal(self, signum: int) -> None:
+        self._signals += 1
+        if self._signals > 1:
+            log.warning("second_signal_exit_now", signal=signum)
+            os._exit(1)
+        log.info("stop_requested", signal=signal.Signals(signum).name)
+        self.stop.set()
+
+    def install_signal_handlers(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self._on_signal, sig)
+
+    def _metadata(self) -> dict[str, str]:
+        return {"drone_id": self.cfg.drone.id, "mission": self.mission_id,
+                "mission_file": str(self.cfg.resolve_path(self.cfg.drone.mission)),
+                "software_version": __version__, "epoch": str(self.epoch),
+                "frame": self.mission.frame, "rate_hz": repr(self.cfg.tick.rate_hz),
+                "time_scale": repr(self.clock.scale), "config": config_to_toml(self.cfg)}
+
+    async def run(self) -> int:
+        """Run until stopped; returns the exit status (0 after a clean stop)."""
+        cfg = self.cfg
+        structlog.contextvars.bind_contextvars(drone_id=cfg.drone.id)
+        tctx = TransportContext(drone_id=cfg.drone.id, mission_id=self.mission_id)
+        transport = open_transport(cfg.transport.url, tctx)
+        s = self.traj.start
+        vctx = VehicleContext(drone_id=cfg.drone.id, frame=self.mission.frame,
+                              start=(s.x, s.y, s.z, s.yaw), clock=self.clock)
+        vehicle = open_vehicle(cfg.vehicle.url, vctx)
+        if cfg.recording.enabled:
+            path = recording_path(cfg, self.clock)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.recorder = Recorder(path, metadata=self._metadata(),
+                                     flush_interval_s=cfg.recording.flush_interval_s,
+                                     clock_ns=self.clock.wall_ns)
+            log.info("recording", path=str(path))
+        sink = structlog_to_recorder(self.recorder) if self.recorder is not None else None
+        if sink is not None:
+            SINKS.append(sink)
+        try:
+            async with contextlib.AsyncExitStack() as stack:
+                self.transport = await stack.enter_async_context(transport)
+                self.vehicle = await stack.enter_async_context(vehicle)
+                await stack.enter_async_context(serve_unix(self.socket_path, self.handle))
+                log.info("daemon_ready", transport=self.transport.describe(),
+                         socket=str(self.socket_path), mission=self.mission_id,
+                         duration_s=self.traj.duration, rate_hz=cfg.tick.rate_hz,
+                         time_scale=self.clock.scale)
+                self.ready.set()
+                try:
+                    async with asyncio.TaskGroup() as tg:
+                        tg.create_task(self._wait_stop(), name="shutdown")
+                        tg.create_task(vehicle.run(), name="vehicle")
+                        tg.create_task(self._position_intake(vehicle), name="position_intake")
+                        tg.create_task(self._gamma_intake(transport), name="gamma_intake")
+                        tg.create_task(self._tick_loop(), name="tick")
+                        tg.create_task(self._setpoint_output(vehicle), name="setpoint_output")
+                        tg.create_task(self._gamma_output(transport), name="gamma_output")
+                        tg.create_task(self._status_loop(), name="status")
+                        if self.recorder is not None:
+                            tg.create_task(self.recorder.run(self.stop), name="recorder")
+                except* ShutdownRequested:
+                    log.info("shutdown", mode=self.mode.label, gamma=round(self.state.gamma, 3))
+        finally:
+            if sink is not None:
+                SINKS.remove(sink)
+            if self.recorder is not None:
+                rec = self.recorder
+                try:
+                    async with asyncio.timeout(CLOSE_TIMEOUT_S):
+                        await asyncio.to_thread(rec.close)
+                except TimeoutError:
+                    log.error("recorder_close_timeout")
+                self.recorder = None
+        log.info("shutdown_complete")
+        return 0
+
+
+def check_config(cfg: Config) -> None:
+    """Refuse to start on a config whose files do not load (names the key and the file)."""
+    mpath = cfg.resolve_path(cfg.drone.mission)
+    try:
+        mission = load_mission(mpath)
+        mission.drone(cfg.drone.id)
+    except Exception as exc:
+        raise ConfigError(f"{cfg.source}: drone.mission: {exc}") from exc

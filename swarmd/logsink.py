@@ -1,0 +1,25 @@
+"""Where log events go besides stderr: a list of sinks the daemon's recorder joins.
+
+``cli.configure_logging`` puts :func:`forward_to_sinks` in the structlog chain once; a daemon
+appends its recorder's processor to :data:`SINKS` while it runs, so every log event is also in
+the MCAP file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, MutableMapping
+from typing import Any
+
+Sink = Callable[[Any, str, MutableMapping[str, Any]], MutableMapping[str, Any]]
+SINKS: list[Sink] = []
+
+
+def forward_to_sinks(logger: Any, method_name: str, event_dict: MutableMapping[str, Any]
+                     ) -> MutableMapping[str, Any]:
+    """A structlog processor: hand the event to every sink; never fails the log call."""
+    for sink in SINKS:
+        try:
+            sink(logger, method_name, event_dict)
+        except Exception:  # noqa: BLE001 - logging must never raise into the caller
+            pass
+    return event_dict
