@@ -201,14 +201,65 @@ def cmd_test(args: list[str]) -> int:
     return run([PY, "-m", "pytest", "-q", *args])
 
 
+def package_tree() -> tuple[Path, dict[str, str]] | None:
+    """Lay the source out as installed (transports/ at swarmd/transports, ...) with symlinks.
+
+    mypy cannot follow [tool.setuptools] package-dir, so run on the source dirs it would not find
+    ``swarmd.transports`` or ``swarmd.plugins``. Returns the tree and {tree prefix: source
+    prefix} for mapping mypy's paths back, or None when there is no mapping to lay out.
+    """
+    setuptools_cfg = tomllib.loads(PYPROJECT.read_text()).get("tool", {}).get("setuptools", {})
+    package_dir: dict[str, str] = setuptools_cfg.get("package-dir", {})
+    top = {p for p in package_dir if "." not in p}
+    if not package_dir or any(p.count(".") > 1 or p.split(".")[0] not in top for p in package_dir):
+        return None  # only "pkg" and "pkg.sub" mappings are laid out
+    tree = ROOT / ".mypy_cache" / "package-tree"
+    shutil.rmtree(tree, ignore_errors=True)
+    prefixes: dict[str, str] = {}
+    for pkg, src in sorted(package_dir.items()):  # "swarmd" sorts before "swarmd.x"
+        dest = tree.joinpath(*pkg.split("."))
+        if pkg in top:
+            dest.mkdir(parents=True)
+            for entry in (ROOT / src).iterdir():
+                if entry.name != "__pycache__":
+                    (dest / entry.name).symlink_to(entry)
+        else:
+            if dest.is_symlink():  # a same-named entry of the parent's source dir: the map wins
+                dest.unlink()
+            dest.symlink_to(ROOT / src, target_is_directory=True)
+        prefixes[pkg.replace(".", "/") + "/"] = Path(src).as_posix().rstrip("/") + "/"
+    return tree, prefixes
+
+
+def run_mypy() -> bool:
+    """mypy --strict (settings from [tool.mypy]) over every package, as it is installed."""
+    laid_out = package_tree()
+    if laid_out is None:
+        return run([PY, "-m", "mypy"]) == 0
+    tree, prefixes = laid_out
+    cmd = [str(PY), "-m", "mypy", "--config-file", str(PYPROJECT)]
+    cmd += ["--cache-dir", str(ROOT / ".mypy_cache")]
+    for pkg in sorted(p for p in prefixes if p.count("/") == 1):
+        cmd += ["-p", pkg.rstrip("/")]
+    log(f"$ {shlex.join(cmd)}   (in {tree.relative_to(ROOT)}, paths shown as in the repo)")
+    proc = subprocess.run(cmd, cwd=tree, env=venv_env(), stdout=subprocess.PIPE, text=True)
+    ordered = sorted(prefixes.items(), key=lambda kv: -len(kv[0]))
+    for line in proc.stdout.splitlines():
+        for shown, real in ordered:
+            if line.startswith(shown):
+                line = real + line[len(shown) :]
+                break
+        print(line, flush=True)
+    return proc.returncode == 0
+
+
 def cmd_check(args: list[str]) -> int:
     if args:
         log(f"check takes no arguments (got {shlex.join(args)})")
         return 2
     ensure_venv(DEV_EXTRAS)
-    # mypy's targets (swarmd, transports, plugins) and strictness come from [tool.mypy]
     ruff_ok = run([PY, "-m", "ruff", "check", "."]) == 0
-    mypy_ok = run([PY, "-m", "mypy"]) == 0
+    mypy_ok = run_mypy()
     failed = [name for name, good in (("ruff", ruff_ok), ("mypy", mypy_ok)) if not good]
     if failed:
         log(f"check failed: {', '.join(failed)}")
