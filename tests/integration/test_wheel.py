@@ -47,9 +47,10 @@ for name in names:
         importlib.import_module(name)
     except ImportError as exc:
         report["modules"][name] = {"status": "import-error", "missing": exc.name,
+                                   "summary": repr(exc), "error": traceback.format_exc()}
+    except BaseException as exc:
+        report["modules"][name] = {"status": "error", "summary": repr(exc),
                                    "error": traceback.format_exc()}
-    except BaseException:
-        report["modules"][name] = {"status": "error", "error": traceback.format_exc()}
     else:
         report["modules"][name] = {"status": "ok"}
 import swarmd
@@ -238,7 +239,7 @@ def test_module_imports_from_the_wheel(module: str, import_report: dict[str, Any
     missing = (result.get("missing") or "").split(".")[0]
     if result["status"] == "import-error" and missing in OPTIONAL_DEPENDENCIES:
         pytest.skip(f"optional dependency {missing} is not installed")
-    assert result["status"] == "ok", result["error"]
+    assert result["status"] == "ok", f"{result['summary']}\n{result['error']}"
 
 
 def test_console_script_runs_from_the_fresh_venv(fresh_venv: Path, tmp_path: Path) -> None:
