@@ -120,6 +120,7 @@ class Vehicle(Protocol):
 
 def open_vehicle(url: str, context: VehicleContext) -> Vehicle:
     """The plugin for ``url``'s scheme, built from the URL."""
-    cls = resolve(url, BUILTIN_PLUGINS, ENTRY_POINT_GROUP, UnknownPluginError, "vehicle plugin")
+    cls: Any = resolve(url, BUILTIN_PLUGINS, ENTRY_POINT_GROUP, UnknownPluginError,
+                       "vehicle plugin")
     plugin: Vehicle = cls.from_url(url, context)
     return plugin

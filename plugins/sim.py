@@ -19,8 +19,10 @@ from collections.abc import AsyncIterator, Mapping
 from typing import Any, Self
 from urllib.parse import parse_qs, urlsplit
 
-from swarmd.errors import UnknownPluginError
+import numpy as np
 from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
+
+from swarmd.errors import UnknownPluginError
 from swarmd.sim.vehicle import (
     Disturbance,
     DisturbanceDriver,
@@ -63,7 +65,7 @@ class SimVehicle:
         self.noise = noise
         self._rng = random.Random(seed)
         sx, sy, sz, syaw = context.start
-        self.model = VehicleModel([[sx, sy, sz]], params)
+        self.model = VehicleModel(np.array([[sx, sy, sz]], dtype=float), params)
         self.model.yaw[0] = syaw
         self.model.yaw_sp[0] = syaw
         self.state = VehicleState(connected=True, armed=True, mode="sim-offboard",

@@ -67,10 +67,11 @@ def failure(reason: str) -> dict[str, Any]:
 @contextlib.asynccontextmanager
 async def serve_unix(path: Path, handler: Handler) -> AsyncIterator[asyncio.Server]:
     """Serve ``handler`` on an owner-only Unix socket at ``path`` while the context is open."""
+    # start-up only, before serving: a blocking stat/mkdir here is fine
     path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     with contextlib.suppress(FileNotFoundError):
-        if stat.S_ISSOCK(path.lstat().st_mode):
-            path.unlink()
+        if stat.S_ISSOCK(path.lstat().st_mode):  # noqa: ASYNC240
+            path.unlink()  # noqa: ASYNC240
         else:
             raise SwarmdError(f"{path}: exists and is not a socket; refusing to replace it")
 
@@ -108,10 +109,11 @@ async def serve_unix(path: Path, handler: Handler) -> AsyncIterator[asyncio.Serv
         with contextlib.suppress(Exception):
             await asyncio.wait_for(server.wait_closed(), 1.0)
         with contextlib.suppress(FileNotFoundError):
-            path.unlink()
+            path.unlink()  # noqa: ASYNC240 - shutdown only
 
 
-async def request(path: str | Path, req: Mapping[str, Any], timeout: float = 5.0
+async def request(path: str | Path, req: Mapping[str, Any],
+                  timeout: float = 5.0  # noqa: ASYNC109 - one deadline per step, not overall
                   ) -> dict[str, Any]:
     """Send one request to a daemon's control socket and return its reply."""
     try:

@@ -38,8 +38,8 @@ from swarmd.core.mission import Mission, load_mission
 from swarmd.core.modes import ExitCode, Mode, Reply, Service, request
 from swarmd.core.neighbours import ACCEPTED, NeighbourEvent, NeighbourTable
 from swarmd.errors import ConfigError, WireError
-from swarmd.plugins.base import Pose, Setpoint, Vehicle, VehicleContext, open_vehicle
 from swarmd.logsink import SINKS
+from swarmd.plugins.base import Pose, Setpoint, Vehicle, VehicleContext, open_vehicle
 from swarmd.recorder import Recorder, structlog_to_recorder
 from swarmd.transports.base import Transport, TransportContext, open_transport
 from swarmd.wire import Codec, GammaMessage, load_key
@@ -51,7 +51,7 @@ STATUS_INTERVAL_S = 1.0
 CLOSE_TIMEOUT_S = 5.0
 
 
-class ShutdownRequested(Exception):  # noqa: N818 - it is a request, not an error
+class ShutdownRequested(Exception):
     """Raised inside the TaskGroup when a stop signal arrived."""
 
 
@@ -169,7 +169,8 @@ class Daemon:
             return "no position from the vehicle yet"
         age = now - self.pose.t_mono
         if age > self.cfg.vehicle.pose_timeout_s:
-            return f"the last position is {age:.2f} s old (limit {self.cfg.vehicle.pose_timeout_s} s)"
+            return (f"the last position is {age:.2f} s old "
+                    f"(limit {self.cfg.vehicle.pose_timeout_s} s)")
         if self.vehicle is not None:
             why = self.vehicle.ready_reason()
             if why:
@@ -206,7 +207,7 @@ class Daemon:
         if op == "disturb":
             if self.vehicle is None:
                 return failure("no vehicle")
-            out = self.vehicle.control(req)
+            out: dict[str, Any] = self.vehicle.control(req)
             self._rec("/control", {"request": req, "reply": out, "source": "socket"})
             return out
         service = Service(req["service"])
@@ -221,9 +222,9 @@ class Daemon:
                 out = {"success": True, "exit_code": int(ExitCode.SUCCESS),
                        "reason": f"{service.value} scheduled at {at:.3f}", "mode": self.mode.label}
         else:
-            r = self.apply(service, start, "socket")
-            out = {"success": r.success, "exit_code": int(r.exit_code), "reason": r.reason,
-                   "mode": r.mode.label}
+            rep = self.apply(service, start, "socket")
+            out = {"success": rep.success, "exit_code": int(rep.exit_code), "reason": rep.reason,
+                   "mode": rep.mode.label}
         log.info("control_request", op=op, service=service.value, at=at, **out)
         self._rec("/control", {"request": req, "reply": out, "source": "socket"})
         return out
@@ -263,10 +264,11 @@ class Daemon:
         if self.pending is not None and self.clock.wall() >= self.pending[1]:
             service, _, source = self.pending
             self.pending = None
-            r = self.apply(service, True, source)
+            rep = self.apply(service, True, source)
             self._rec("/control", {"request": {"op": "start", "service": service.value},
-                                   "reply": {"success": r.success, "exit_code": int(r.exit_code),
-                                             "reason": r.reason}, "source": source})
+                                   "reply": {"success": rep.success,
+                                             "exit_code": int(rep.exit_code),
+                                             "reason": rep.reason}, "source": source})
         if not self._autostart_done and self.pose is not None:
             self._autostart()
         mode = self.mode
@@ -471,7 +473,7 @@ class Daemon:
                 self.transport = await stack.enter_async_context(transport)
                 self.vehicle = await stack.enter_async_context(vehicle)
                 await stack.enter_async_context(serve_unix(self.socket_path, self.handle))
-                log.info("daemon_ready", transport=self.transport.describe(),
+                log.info("daemon_ready", transport=transport.describe(),
                          socket=str(self.socket_path), mission=self.mission_id,
                          duration_s=self.traj.duration, rate_hz=cfg.tick.rate_hz,
                          time_scale=self.clock.scale)

@@ -125,8 +125,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     configure_logging("warning")
     opts = DemoOptions(scenario=args.scenario, drones=args.drones, mode=args.mode,
                        time_scale=args.time_scale, mission=args.mission, out=args.out,
-                       rate_hz=args.rate, transport=args.transport, quiet=args.quiet,
-                       plots=not args.no_plots)
+                       rate_hz=args.rate, transport=args.transport, quiet=args.quiet)
     return run_demo(opts)
 
 
@@ -184,5 +183,6 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     m.add_argument("--transport", choices=("udp",), default="udp")
     m.add_argument("--out", help="output folder (default: runs/demo-<time>)")
     m.add_argument("--quiet", action="store_true", help="no progress lines")
-    m.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    m.add_argument("--no-plots", action="store_true",
+                   help="do not write PNG plots (plots arrive with `swarmd log plot`)")
     m.set_defaults(func=_cmd_demo)

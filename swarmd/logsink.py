@@ -7,6 +7,7 @@ the MCAP file.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, MutableMapping
 from typing import Any
 
@@ -18,8 +19,6 @@ def forward_to_sinks(logger: Any, method_name: str, event_dict: MutableMapping[s
                      ) -> MutableMapping[str, Any]:
     """A structlog processor: hand the event to every sink; never fails the log call."""
     for sink in SINKS:
-        try:
+        with contextlib.suppress(Exception):  # logging must never raise into the caller
             sink(logger, method_name, event_dict)
-        except Exception:  # noqa: BLE001 - logging must never raise into the caller
-            pass
     return event_dict

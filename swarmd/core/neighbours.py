@@ -39,7 +39,7 @@ class NeighbourEvent(NamedTuple):
 class Neighbour:
     """The newest value of one owner."""
 
-    __slots__ = ("owner", "epoch", "seq", "gamma", "gamma_dot", "recv_time", "sent_at", "mode")
+    __slots__ = ("epoch", "gamma", "gamma_dot", "mode", "owner", "recv_time", "sent_at", "seq")
 
     def __init__(self, owner: str, epoch: int, seq: int, gamma: float, gamma_dot: float,
                  recv_time: float, sent_at: float, mode: int) -> None:

@@ -82,8 +82,26 @@ class Segment:
 class _Poly:
     """A segment in power basis with its derivatives, for fast evaluation."""
 
-    __slots__ = ("t0", "duration", "inv_d", "px", "py", "pz", "pw", "pt",
-                 "dpx", "dpy", "dpz", "dpw", "dpt", "ddpx", "ddpy", "ddpz", "ddpw", "ddpt")
+    __slots__ = (
+        "ddpt",
+        "ddpw",
+        "ddpx",
+        "ddpy",
+        "ddpz",
+        "dpt",
+        "dpw",
+        "dpx",
+        "dpy",
+        "dpz",
+        "duration",
+        "inv_d",
+        "pt",
+        "pw",
+        "px",
+        "py",
+        "pz",
+        "t0",
+    )
 
     def __init__(self, t0: float, seg: Segment) -> None:
         self.t0 = t0
@@ -123,7 +141,7 @@ def _horner1(c: tuple[float, ...], u: float) -> float:
 class Trajectory:
     """One drone's planned trajectory p_d(t_d), t_d in [0, duration]."""
 
-    __slots__ = ("segments", "duration", "_polys", "_starts", "_start", "_end")
+    __slots__ = ("_end", "_polys", "_start", "_starts", "duration", "segments")
 
     def __init__(self, segments: Sequence[Segment]) -> None:
         if not segments:

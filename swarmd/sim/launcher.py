@@ -42,7 +42,6 @@ class DemoOptions:
     rate_hz: float = 20.0
     transport: str = "udp"
     quiet: bool = False
-    plots: bool = True
     start_delay_s: float = 1.0
     timeout_s: float | None = None
     kill: str | None = None  # drone id to SIGKILL mid-mission (tests)
@@ -113,7 +112,7 @@ socket = "{sock_dir / (did + '.sock')}"
 
 
 async def _wait_ready(socks: list[Path], procs: list[subprocess.Popen[bytes]],
-                      timeout: float) -> None:
+                      timeout: float) -> None:  # noqa: ASYNC109 - a plain budget
     deadline = time.monotonic() + timeout
     pending = set(range(len(socks)))
     while pending:
@@ -164,7 +163,7 @@ async def _fly(opts: DemoOptions, ids: list[str], cfgs: list[Path], socks: list[
         for did, cfg in zip(ids, cfgs, strict=True):
             f = (out / f"{did}.log").open("wb")
             logs.append(f)
-            procs.append(subprocess.Popen(
+            procs.append(subprocess.Popen(  # noqa: ASYNC220 - Popen returns at once
                 [sys.executable, "-m", "swarmd.cli", "run", "--config", str(cfg)],
                 stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                 start_new_session=True))
@@ -293,13 +292,4 @@ def run_demo(opts: DemoOptions) -> int:
     summary.update(scenario=opts.scenario, mode=opts.mode, time_scale=opts.time_scale)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary)
-    if opts.plots:
-        try:
-            from swarmd.analysis.plots import plot_files
-        except ImportError:
-            pass
-        else:
-            written = plot_files([out / f"{d}.mcap" for d in ids], out)
-            if written:
-                print(f"plots: {', '.join(p.name for p in written)}")
     return 0

@@ -47,7 +47,8 @@ class VehicleParams:
 def _clip_norm(v: Array, limit: float) -> Array:
     n = np.sqrt(np.einsum("ij,ij->i", v, v))
     scale = np.minimum(1.0, limit / np.maximum(n, 1e-12))
-    return v * scale[:, None]
+    out: Array = v * scale[:, None]
+    return out
 
 
 class VehicleModel:

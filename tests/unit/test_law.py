@@ -168,5 +168,5 @@ def test_convergence_bound_matches_formula_1_12() -> None:
                                  {"gamma_ddot_max": 0.0}])
 def test_bad_gains_are_refused(bad: dict[str, float]) -> None:
     """Negative, non-finite or inconsistent gains raise ValueError naming the gain."""
-    with pytest.raises(ValueError, match="gamma|gain"):
+    with pytest.raises(ValueError, match=r"gamma|gain"):
         Gains(**bad)

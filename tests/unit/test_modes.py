@@ -6,7 +6,7 @@ import pytest
 
 from swarmd.core.modes import ExitCode, Mode, Service, mission_complete, request
 
-I, T, C = Mode.IDLE, Mode.TRAJECTORY, Mode.CONSENSUS
+I, T, C = Mode.IDLE, Mode.TRAJECTORY, Mode.CONSENSUS  # noqa: E741 - reads as a table
 TR, CO = Service.TRAJECTORY, Service.CONSENSUS
 S, E, A, F = ExitCode.SUCCESS, ExitCode.ESCALATION, ExitCode.ALREADY_DONE, ExitCode.FAILURE
 
