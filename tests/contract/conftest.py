@@ -1,0 +1,153 @@
+"""The transports the contract suite runs over.
+
+Adding a transport is one entry in :data:`TRANSPORTS`: a function giving the URLs of ``n``
+members that reach each other, the modules it needs (its cases skip when one is missing), and
+optionally an availability probe and a ``settle`` coroutine for transports that need time to
+discover each other (it must return once every member hears every other, with the receive
+queues drained; the tests compare counters from that point on). For example::
+
+    "zenoh": TransportEntry(urls=zenoh_urls, requires=("zenoh",), settle=zenoh_settle),
+
+Every asynchronous test runs on the default asyncio loop and, when installed, on uvloop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import importlib.util
+import random
+import select
+import socket
+import uuid
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import pytest
+from swarmd.transports.base import Transport, TransportContext, open_transport
+
+
+@dataclass(frozen=True)
+class TransportEntry:
+    urls: Callable[[int], list[str]]
+    requires: tuple[str, ...] = ()
+    available: Callable[[], str | None] = lambda: None  # a reason to skip, or None
+    settle: Callable[[Sequence[Transport]], Awaitable[None]] | None = None
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports free on 127.0.0.1 right now (bound at once, then released)."""
+    with contextlib.ExitStack() as stack:
+        socks = [
+            stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+            for _ in range(n)
+        ]
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+
+
+def memory_urls(n: int) -> list[str]:
+    bus = f"contract-{uuid.uuid4().hex}"
+    return [f"memory://{bus}"] * n
+
+
+def udp_unicast_urls(n: int) -> list[str]:
+    ports = free_udp_ports(n)
+    urls = []
+    for port in ports:
+        peers = "&".join(f"peer=127.0.0.1:{p}" for p in ports if p != port)
+        urls.append(f"udp://127.0.0.1:{port}?{peers}")
+    return urls
+
+
+def _random_group() -> str:
+    return f"239.255.{random.randrange(1, 255)}.{random.randrange(1, 255)}"
+
+
+def udp_multicast_urls(n: int) -> list[str]:
+    group = f"{_random_group()}:{free_udp_ports(1)[0]}"
+    return [f"udp://127.0.0.1:0?group={group}&iface=127.0.0.1&ttl=0"] * n
+
+
+@functools.cache
+def loopback_multicast_problem() -> str | None:
+    """Why IPv4 multicast on 127.0.0.1 does not work on this machine, or None if it does."""
+    group = _random_group()
+    try:
+        with (
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx,
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx,
+        ):
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            rx.bind((group, 0))
+            port = rx.getsockname()[1]
+            rx.setsockopt(
+                socket.IPPROTO_IP,
+                socket.IP_ADD_MEMBERSHIP,
+                socket.inet_aton(group) + socket.inet_aton("127.0.0.1"),
+            )
+            tx.bind(("127.0.0.1", 0))
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            tx.sendto(b"probe", (group, port))
+            if not select.select([rx], [], [], 1.0)[0]:
+                return "multicast on the loopback interface delivers nothing on this machine"
+            rx.recv(64)
+    except OSError as exc:
+        return f"multicast on the loopback interface fails on this machine: {exc}"
+    return None
+
+
+TRANSPORTS: dict[str, TransportEntry] = {
+    "memory": TransportEntry(urls=memory_urls),
+    "udp": TransportEntry(urls=udp_unicast_urls),
+    "udp-multicast": TransportEntry(urls=udp_multicast_urls, available=loopback_multicast_problem),
+}
+
+
+def pytest_asyncio_loop_factories(
+    config: pytest.Config, item: pytest.Item
+) -> Mapping[str, Callable[[], asyncio.AbstractEventLoop]]:
+    """Run each asynchronous contract test on asyncio's loop and on uvloop (if installed)."""
+    factories: dict[str, Callable[[], asyncio.AbstractEventLoop]] = {
+        "asyncio": asyncio.new_event_loop
+    }
+    try:
+        import uvloop
+    except ImportError:
+        return factories
+    factories["uvloop"] = uvloop.new_event_loop
+    return factories
+
+
+@dataclass(frozen=True)
+class Members:
+    """Makes the (unopened) transports of one test, from the chosen entry."""
+
+    entry: TransportEntry
+
+    def make(self, n: int, queue_size: int = 1024) -> list[Transport]:
+        return [
+            open_transport(url, TransportContext(f"drone{i}", "contract", queue_size))
+            for i, url in enumerate(self.entry.urls(n))
+        ]
+
+    async def settle(self, transports: Sequence[Transport]) -> None:
+        if self.entry.settle is not None:
+            await self.entry.settle(transports)
+
+
+@pytest.fixture(params=sorted(TRANSPORTS))
+def members(request: pytest.FixtureRequest) -> Members:
+    """The transport under test (one test case per entry of TRANSPORTS)."""
+    entry = TRANSPORTS[request.param]
+    for module in entry.requires:
+        if importlib.util.find_spec(module) is None:
+            pytest.skip(f"{request.param}: module {module!r} is not installed")
+    reason = entry.available()
+    if reason is not None:
+        pytest.skip(f"{request.param}: {reason}")
+    return Members(entry)
