@@ -404,7 +404,13 @@ class Daemon:
             msg = self._tx_msg
             if msg is None:
                 continue
-            transport.send(codec.encode(msg))
+            try:
+                frame = codec.encode(msg)
+            except WireError as exc:  # a non-finite or out-of-range gamma: never send it
+                self.counters.reject("tx_" + exc.reason)
+                log.error("gamma_not_sent", reason=exc.reason, gamma=msg.gamma)
+                continue
+            transport.send(frame)
             self.counters.tx_frames += 1
             self._rec("/gamma/tx", {"sender": msg.sender, "mission": msg.mission,
                                     "epoch": msg.epoch, "seq": msg.seq, "sent_at": msg.sent_at,
