@@ -21,7 +21,6 @@ from typing import Any
 
 from swarmd.transports.base import TransportContext
 from swarmd.transports.udp import UdpTransport
-
 from swarmd.wire import Codec, GammaMessage
 
 KEY = b"benchmark key, 32 bytes long...."

@@ -20,9 +20,9 @@ from typing import Any, Self
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
-from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
 
 from swarmd.errors import UnknownPluginError
+from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
 from swarmd.sim.vehicle import (
     Disturbance,
     DisturbanceDriver,

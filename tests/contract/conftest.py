@@ -25,6 +25,7 @@ from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import pytest
+
 from swarmd.transports.base import Transport, TransportContext, open_transport
 
 

@@ -15,6 +15,8 @@ import threading
 from collections.abc import AsyncIterator, Callable, Sequence
 
 import pytest
+
+from swarmd.errors import ConfigError, TransportError, UnknownTransportError
 from swarmd.transports.base import (
     Transport,
     TransportContext,
@@ -23,8 +25,6 @@ from swarmd.transports.base import (
 )
 from swarmd.transports.memory import MemoryTransport
 from swarmd.transports.udp import UdpTransport
-
-from swarmd.errors import ConfigError, TransportError, UnknownTransportError
 from swarmd.wire import MAX_FRAME, Codec, GammaMessage
 
 from .conftest import Members, free_udp_ports
