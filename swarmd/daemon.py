@@ -89,8 +89,15 @@ def law_gains(cfg: Config) -> Gains:
 
 
 def recording_path(cfg: Config, clock: Clock) -> Path:
+    """The MCAP path of this run; never an existing file (a -N suffix is added)."""
     start = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.wall()))
-    return cfg.resolve_path(cfg.recording.path.replace("{start}", start))
+    path = cfg.resolve_path(cfg.recording.path.replace("{start}", start))
+    n = 1
+    candidate = path
+    while candidate.exists():
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+        n += 1
+    return candidate
 
 
 class Daemon:
@@ -138,6 +145,7 @@ class Daemon:
         self.vehicle: Vehicle | None = None
         self.recorder: Recorder | None = None
         self.ready = asyncio.Event()
+        self.frame_id = self.mission.frame.lower()
         self.socket_path = Path(cfg.control.socket.replace("{drone}", cfg.drone.id))
         self._autostart_done = not cfg.control.autostart
 
@@ -151,6 +159,14 @@ class Daemon:
                  age_s=round(ev.age_s, 3))
         self._rec("/neighbours", {"event": ev.kind, "peer": ev.peer, "epoch": ev.epoch,
                                   "gamma": ev.gamma, "age_s": ev.age_s, "mono": now})
+
+    def _rec_control(self, op: str, service: str, at: float | None, reply: dict[str, Any],
+                     source: str) -> None:
+        self._rec("/control", {"request": {"service": service, "cmd": op, "at": at},
+                               "reply": {"success": bool(reply.get("success")),
+                                         "exit_code": int(reply.get("exit_code", 3)),
+                                         "reason": str(reply.get("reason", ""))},
+                               "source": source})
 
     def _set_mode(self, mode: Mode, reason: str) -> None:
         if mode is self.mode:
@@ -208,7 +224,8 @@ class Daemon:
             if self.vehicle is None:
                 return failure("no vehicle")
             out: dict[str, Any] = self.vehicle.control(req)
-            self._rec("/control", {"request": req, "reply": out, "source": "socket"})
+            self._rec_control("disturb", str(req.get("kind")), None,
+                              {"exit_code": 0 if out.get("success") else 3, **out}, "socket")
             return out
         service = Service(req["service"])
         start = op == "start"
@@ -226,7 +243,7 @@ class Daemon:
             out = {"success": rep.success, "exit_code": int(rep.exit_code), "reason": rep.reason,
                    "mode": rep.mode.label}
         log.info("control_request", op=op, service=service.value, at=at, **out)
-        self._rec("/control", {"request": req, "reply": out, "source": "socket"})
+        self._rec_control(op, service.value, at, out, "socket")
         return out
 
     def status(self) -> dict[str, Any]:
@@ -265,10 +282,9 @@ class Daemon:
             service, _, source = self.pending
             self.pending = None
             rep = self.apply(service, True, source)
-            self._rec("/control", {"request": {"op": "start", "service": service.value},
-                                   "reply": {"success": rep.success,
-                                             "exit_code": int(rep.exit_code),
-                                             "reason": rep.reason}, "source": source})
+            self._rec_control("start", service.value, None,
+                              {"success": rep.success, "exit_code": int(rep.exit_code),
+                               "reason": rep.reason}, source)
         if not self._autostart_done and self.pose is not None:
             self._autostart()
         mode = self.mode
@@ -309,11 +325,11 @@ class Daemon:
         late = lateness > LATE_FRACTION * self.period
         if late:
             ts.late += 1
-        self._rec("/tick", {"seq": ts.ticks, "mono": now, "gamma": st.gamma,
-                            "gamma_dot": st.gamma_dot, "gamma_ddot": st.gamma_ddot,
-                            "alpha": alpha, "neighbour_term": nterm, "e_p": ep, "ex": ex,
-                            "ey": ey, "ez": ez, "lateness_s": lateness, "late": late,
-                            "skipped": ts.skipped, "mode": int(mode), "neighbours": len(gammas)})
+        rec = self.recorder
+        if rec is not None:
+            rec.tick(self.clock.wall_ns(), ts.ticks, now, st.gamma, st.gamma_dot, st.gamma_ddot,
+                     alpha, nterm, ep, ex, ey, ez, lateness, late, ts.skipped, int(mode),
+                     len(gammas))
 
     def _autostart(self) -> None:
         self._autostart_done = True
@@ -351,8 +367,9 @@ class Daemon:
         async for pose in vehicle.poses():
             self.pose = pose
             self.counters.poses += 1
-            self._rec("/pose", {"x": pose.x, "y": pose.y, "z": pose.z, "yaw": pose.yaw,
-                                "frame": self.mission.frame})
+            rec = self.recorder
+            if rec is not None:
+                rec.pose(self.clock.wall_ns(), pose.x, pose.y, pose.z, pose.yaw, self.frame_id)
 
     async def _gamma_intake(self, transport: Transport) -> None:
         codec = self.codec
@@ -374,11 +391,12 @@ class Daemon:
                 c.rx_accepted += 1
             else:
                 c.reject(reason)
-            self._rec("/gamma/rx", {"sender": msg.sender, "epoch": msg.epoch, "seq": msg.seq,
-                                    "sent_at": msg.sent_at, "gamma": msg.gamma,
-                                    "gamma_dot": msg.gamma_dot, "mode": msg.mode,
-                                    "recv_mono": now, "age_s": clock.wall() - msg.sent_at,
-                                    "accepted": reason == ACCEPTED, "reason": reason})
+            rec = self.recorder
+            if rec is not None:
+                wall_ns = clock.wall_ns()
+                rec.gamma_rx(wall_ns, msg.sender, msg.epoch, msg.seq, msg.sent_at, msg.gamma,
+                             msg.gamma_dot, int(msg.mode), now, wall_ns * 1e-9 - msg.sent_at,
+                             reason == ACCEPTED, reason)
             if ev is not None:
                 self._rec_event(ev, now)
 
@@ -391,10 +409,10 @@ class Daemon:
                 continue
             vehicle.send_setpoint(sp)
             self.counters.setpoints += 1
-            self._rec("/setpoint", {"x": sp.x, "y": sp.y, "z": sp.z, "yaw": sp.yaw,
-                                    "vx": sp.vx, "vy": sp.vy, "vz": sp.vz,
-                                    "yaw_rate": sp.yaw_rate, "bounded": False, "reason": "",
-                                    "frame": self.mission.frame})
+            rec = self.recorder
+            if rec is not None:
+                rec.setpoint(self.clock.wall_ns(), sp.x, sp.y, sp.z, sp.yaw, sp.vx, sp.vy, sp.vz,
+                             sp.yaw_rate, False, "", self.frame_id)
 
     async def _gamma_output(self, transport: Transport) -> None:
         codec = self.codec
@@ -412,10 +430,10 @@ class Daemon:
                 continue
             transport.send(frame)
             self.counters.tx_frames += 1
-            self._rec("/gamma/tx", {"sender": msg.sender, "mission": msg.mission,
-                                    "epoch": msg.epoch, "seq": msg.seq, "sent_at": msg.sent_at,
-                                    "gamma": msg.gamma, "gamma_dot": msg.gamma_dot,
-                                    "mode": msg.mode})
+            rec = self.recorder
+            if rec is not None:
+                rec.gamma_tx(self.clock.wall_ns(), msg.sender, msg.mission, msg.epoch, msg.seq,
+                             msg.sent_at, msg.gamma, msg.gamma_dot, msg.mode)
 
     async def _status_loop(self) -> None:
         while True:
@@ -427,7 +445,10 @@ class Daemon:
                 "late_ticks": self.tick_stats.late, "skipped_ticks": self.tick_stats.skipped})
             if self.vehicle is not None:
                 age = None if self.pose is None else self.clock.monotonic() - self.pose.t_mono
-                self._rec("/vehicle", {**self.vehicle.state.as_dict(), "pose_age_s": age})
+                vs = self.vehicle.state
+                self._rec("/vehicle", {"connected": vs.connected, "armed": vs.armed,
+                                       "mode": vs.mode, "link_alive": vs.link_alive,
+                                       "pose_age_s": age, "flavour": vs.flavour})
 
     async def _wait_stop(self) -> None:
         await self.stop.wait()

@@ -77,6 +77,9 @@ class VehicleModel:
 
     def substep(self, h: float) -> None:
         """Advance every vehicle by ``h`` seconds."""
+        if len(self.p) == 1:
+            self._substep_one(h)
+            return
         prm = self.params
         v_cmd = _clip_norm(self.vff + prm.kp * (self.sp - self.p), prm.v_max)
         acc = _clip_norm((v_cmd - self.v) / prm.tau_v, prm.a_max)
@@ -85,6 +88,32 @@ class VehicleModel:
         # yaw: first order towards the setpoint along the shortest way
         err = np.arctan2(np.sin(self.yaw_sp - self.yaw), np.cos(self.yaw_sp - self.yaw))
         self.yaw += err * min(1.0, h / prm.tau_v)
+
+    def _substep_one(self, h: float) -> None:
+        """The same model for a single vehicle on plain floats (numpy costs ~40 us here)."""
+        prm = self.params
+        p, v, sp, vf = self.p[0], self.v[0], self.sp[0], self.vff[0]
+        px, py, pz = float(p[0]), float(p[1]), float(p[2])
+        vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
+        cx = float(vf[0]) + prm.kp * (float(sp[0]) - px)
+        cy = float(vf[1]) + prm.kp * (float(sp[1]) - py)
+        cz = float(vf[2]) + prm.kp * (float(sp[2]) - pz)
+        n = math.sqrt(cx * cx + cy * cy + cz * cz)
+        if n > prm.v_max:
+            s = prm.v_max / n
+            cx, cy, cz = cx * s, cy * s, cz * s
+        ax, ay, az = (cx - vx) / prm.tau_v, (cy - vy) / prm.tau_v, (cz - vz) / prm.tau_v
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        if n > prm.a_max:
+            s = prm.a_max / n
+            ax, ay, az = ax * s, ay * s, az * s
+        vx, vy, vz = vx + ax * h, vy + ay * h, vz + az * h
+        v[0], v[1], v[2] = vx, vy, vz
+        p[0], p[1], p[2] = px + vx * h, py + vy * h, pz + vz * h
+        yaw = float(self.yaw[0])
+        d = float(self.yaw_sp[0]) - yaw
+        err = math.atan2(math.sin(d), math.cos(d))
+        self.yaw[0] = yaw + err * min(1.0, h / prm.tau_v)
 
     def advance(self, duration: float) -> None:
         """Advance by ``duration`` seconds in sub-steps of at most ``params.substep_s``."""

@@ -141,3 +141,21 @@ def test_cli_rejects_unknown_topology(capsys: pytest.CaptureFixture[str]) -> Non
     with pytest.raises(SystemExit):
         main(["sim", "--topology", "star"])
     assert "topology" in capsys.readouterr().err
+
+
+def test_single_vehicle_fast_path_matches_the_vectorised_model() -> None:
+    """The plain-float path for one vehicle gives the same trajectory as the numpy path."""
+    import numpy as np
+
+    from swarmd.sim.vehicle import VehicleModel
+
+    one = VehicleModel(np.array([[0.0, 0.0, 1.0]]))
+    two = VehicleModel(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]))
+    for m in (one, two):
+        m.set_setpoint(0, 2.0, -1.0, 1.5, 1.0, 0.3, 0.0, 0.1)
+    for _ in range(300):
+        one.substep(0.01)
+        two.substep(0.01)
+    assert np.allclose(one.p[0], two.p[0]) and np.allclose(one.v[0], two.v[0])
+    assert np.allclose(one.yaw[0], two.yaw[0])
+    assert not np.allclose(one.p[0], [0.0, 0.0, 1.0])
