@@ -23,7 +23,7 @@ through the entry-point group ``swarmd.plugins``. An implementer writes one clas
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol, Self, runtime_checkable
 
@@ -92,6 +92,9 @@ class VehicleContext:
     start: tuple[float, float, float, float]  # the trajectory's start pose (x, y, z, yaw)
     clock: Clock
     options: Mapping[str, Any] = field(default_factory=dict)
+    # record(channel, log_time_ns, payload): write to the daemon's MCAP file (e.g. "/mavlink");
+    # a no-op when recording is off. Call it from the event loop's thread only.
+    record: Callable[[str, int, Mapping[str, Any]], None] = lambda channel, t_ns, payload: None
 
 
 @runtime_checkable

@@ -85,6 +85,9 @@ class ControlSection:
 @dataclass(frozen=True)
 class SafetySection:
     max_start_distance_m: float = 1.0  # refuse to start farther than this from the start pose
+    geofence: tuple[float, ...] = ()  # (xmin, ymin, zmin, xmax, ymax, zmax); empty: no fence
+    max_step_m: float = 2.0  # a setpoint is at most this far from the current pose
+    max_speed: float = 5.0  # velocity feed-forward cap (m/s)
     exit_when_done: bool = False  # exit 0 once the mission is accomplished
 
 
@@ -142,6 +145,12 @@ def _convert(value: Any, typ: Any, where: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
+    if origin is tuple and get_args(typ)[0] is float:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list of numbers, got {value!r}")
+        return tuple(_convert(v, float, f"{where}[{i}]") for i, v in enumerate(value))
     if origin is tuple:
         if isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
@@ -245,6 +254,16 @@ def _validate(cfg: Config) -> None:
         raise bad("vehicle.pose_timeout_s", "must be > 0 s")
     if not cfg.safety.max_start_distance_m > 0.0:
         raise bad("safety.max_start_distance_m", "must be > 0 m")
+    g = cfg.safety.geofence
+    if g:
+        if len(g) != 6 or not all(math.isfinite(v) for v in g):
+            raise bad("safety.geofence", f"expected 6 finite numbers [xmin, ymin, zmin, xmax, "
+                                         f"ymax, zmax], got {list(g)}")
+        if not all(g[k] < g[k + 3] for k in range(3)):
+            raise bad("safety.geofence", f"each min must be below its max, got {list(g)}")
+    for key in ("max_step_m", "max_speed"):
+        if not getattr(cfg.safety, key) > 0.0:
+            raise bad(f"safety.{key}", f"must be > 0, got {getattr(cfg.safety, key)!r}")
 
 
 def load_config(path: str | Path, env: Mapping[str, str] | None = None,
@@ -276,7 +295,7 @@ def config_to_toml(cfg: Config) -> str:
             elif isinstance(v, float):
                 s = "inf" if v == math.inf else "-inf" if v == -math.inf else repr(v)
             elif isinstance(v, tuple):
-                s = "[" + ", ".join(_q(x) for x in v) + "]"
+                s = "[" + ", ".join(repr(x) if isinstance(x, float) else _q(x) for x in v) + "]"
             else:
                 s = _q(str(v))
             lines.append(f"{f.name} = {s}")

@@ -37,6 +37,7 @@ from swarmd.core.law import Gains, LawState, initial_state, step
 from swarmd.core.mission import Mission, load_mission
 from swarmd.core.modes import ExitCode, Mode, Reply, Service, request
 from swarmd.core.neighbours import ACCEPTED, NeighbourEvent, NeighbourTable
+from swarmd.core.safety import Fence, bound_setpoint
 from swarmd.errors import ConfigError, WireError
 from swarmd.logsink import SINKS
 from swarmd.plugins.base import Pose, Setpoint, Vehicle, VehicleContext, open_vehicle
@@ -71,6 +72,7 @@ class Counters:
     tx_frames: int = 0
     poses: int = 0
     setpoints: int = 0
+    bounded: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
 
     def reject(self, reason: str) -> None:
@@ -146,6 +148,12 @@ class Daemon:
         self.recorder: Recorder | None = None
         self.ready = asyncio.Event()
         self.frame_id = self.mission.frame.lower()
+        sf = cfg.safety
+        g = sf.geofence
+        inf = math.inf
+        self.fence = Fence(lo=(g[0], g[1], g[2]) if g else (-inf, -inf, -inf),
+                           hi=(g[3], g[4], g[5]) if g else (inf, inf, inf),
+                           max_step_m=sf.max_step_m, max_speed=sf.max_speed)
         self.socket_path = Path(cfg.control.socket.replace("{drone}", cfg.drone.id))
         self._autostart_done = not cfg.control.autostart
 
@@ -153,6 +161,36 @@ class Daemon:
     def _rec(self, channel: str, payload: dict[str, Any]) -> None:
         if self.recorder is not None:
             self.recorder.record(channel, self.clock.wall_ns(), payload)
+
+    def _rec_plugin(self, channel: str, t_ns: int, payload: Any) -> None:
+        if self.recorder is not None:
+            self.recorder.record(channel, t_ns, payload)
+
+    def _hook_transport(self, transport: Transport) -> None:
+        """Optional transport hooks: peer liveliness (Zenoh) and remote control (queryables).
+
+        A transport that can tell when a peer appears or goes away offers
+        ``set_peer_listener(callback(peer: str, alive: bool))``: a peer gone drops it from the
+        neighbour table at once (the gamma expiry stays the rule; this is a faster signal).
+        One that can carry control requests offers ``set_control_handler(handler)`` with the
+        same async handler as the Unix socket.
+        """
+        listen = getattr(transport, "set_peer_listener", None)
+        if callable(listen):
+            listen(self._peer_liveliness)
+        ctl = getattr(transport, "set_control_handler", None)
+        if callable(ctl):
+            ctl(self.handle)
+
+    def _peer_liveliness(self, peer: str, alive: bool) -> None:
+        now = self.clock.monotonic()
+        log.info("peer_liveliness", peer=peer, alive=alive)
+        self._rec("/neighbours", {"event": "alive" if alive else "gone", "peer": peer,
+                                  "epoch": 0, "gamma": 0.0, "age_s": 0.0, "mono": now})
+        if not alive:
+            ev = self.table.drop(peer)
+            if ev is not None:
+                self._rec_event(ev, now)
 
     def _rec_event(self, ev: NeighbourEvent, now: float) -> None:
         log.info("neighbour_" + ev.kind, peer=ev.peer, gamma=round(ev.gamma, 3),
@@ -268,6 +306,7 @@ class Daemon:
                          "rx_accepted": self.counters.rx_accepted,
                          "tx_frames": self.counters.tx_frames, "poses": self.counters.poses,
                          "setpoints": self.counters.setpoints,
+                         "bounded_setpoints": self.counters.bounded,
                          "rejected": dict(self.counters.rejected)},
             "time_scale": self.clock.scale,
         }
@@ -407,12 +446,18 @@ class Daemon:
             sp = self.setpoint
             if sp is None:
                 continue
+            pose = self.pose
+            b = bound_setpoint(sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, self.fence,
+                               None if pose is None else (pose.x, pose.y, pose.z))
+            if b.bounded:
+                sp = Setpoint(b.x, b.y, b.z, sp.yaw, b.vx, b.vy, b.vz, sp.yaw_rate)
+                self.counters.bounded += 1
             vehicle.send_setpoint(sp)
             self.counters.setpoints += 1
             rec = self.recorder
             if rec is not None:
                 rec.setpoint(self.clock.wall_ns(), sp.x, sp.y, sp.z, sp.yaw, sp.vx, sp.vy, sp.vz,
-                             sp.yaw_rate, False, "", self.frame_id)
+                             sp.yaw_rate, b.bounded, b.reason, self.frame_id)
 
     async def _gamma_output(self, transport: Transport) -> None:
         codec = self.codec
@@ -481,10 +526,6 @@ class Daemon:
         structlog.contextvars.bind_contextvars(drone_id=cfg.drone.id)
         tctx = TransportContext(drone_id=cfg.drone.id, mission_id=self.mission_id)
         transport = open_transport(cfg.transport.url, tctx)
-        s = self.traj.start
-        vctx = VehicleContext(drone_id=cfg.drone.id, frame=self.mission.frame,
-                              start=(s.x, s.y, s.z, s.yaw), clock=self.clock)
-        vehicle = open_vehicle(cfg.vehicle.url, vctx)
         if cfg.recording.enabled:
             path = recording_path(cfg, self.clock)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -492,6 +533,12 @@ class Daemon:
                                      flush_interval_s=cfg.recording.flush_interval_s,
                                      clock_ns=self.clock.wall_ns)
             log.info("recording", path=str(path))
+        s = self.traj.start
+        vctx = VehicleContext(drone_id=cfg.drone.id, frame=self.mission.frame,
+                              start=(s.x, s.y, s.z, s.yaw), clock=self.clock,
+                              record=self._rec_plugin)
+        vehicle = open_vehicle(cfg.vehicle.url, vctx)
+        self._hook_transport(transport)
         sink = structlog_to_recorder(self.recorder) if self.recorder is not None else None
         if sink is not None:
             SINKS.append(sink)

@@ -226,7 +226,7 @@ TICK = _root(_closed("swarmd.Tick", "State of one control tick", {
 }))
 
 NEIGHBOUR_EVENT = _root(_closed("swarmd.NeighbourEvent", "A change of the neighbour set", {
-    "event": _str("what happened", enum=["join", "expire", "restart"]),
+    "event": _str("what happened", enum=["join", "expire", "restart", "alive", "gone"]),
     "peer": _str("neighbour's drone id"),
     "epoch": _int("its boot epoch"),
     "gamma": _num("its last gamma, s"),
