@@ -77,7 +77,10 @@ async def serve_unix(path: Path, handler: Handler) -> AsyncIterator[asyncio.Serv
 
     async def on_client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
-            line = await asyncio.wait_for(reader.readline(), 5.0)
+            try:
+                line = await asyncio.wait_for(reader.readline(), 5.0)
+            except ValueError:  # past the stream limit: LimitOverrunError / ValueError
+                line = b"x" * (MAX_REQUEST + 1)
             if len(line) > MAX_REQUEST:
                 reply = failure("request too long")
             else:

@@ -262,8 +262,9 @@ class Daemon:
             if self.vehicle is None:
                 return failure("no vehicle")
             out: dict[str, Any] = self.vehicle.control(req)
-            self._rec_control("disturb", str(req.get("kind")), None,
-                              {"exit_code": 0 if out.get("success") else 3, **out}, "socket")
+            out.setdefault("exit_code", int(ExitCode.SUCCESS if out.get("success")
+                                            else ExitCode.FAILURE))
+            self._rec_control("disturb", str(req.get("kind")), None, out, "socket")
             return out
         service = Service(req["service"])
         start = op == "start"

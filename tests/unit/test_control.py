@@ -15,7 +15,6 @@ import shutil
 import stat
 import sys
 import tempfile
-import time
 import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
@@ -37,17 +36,16 @@ TIME_SCALE = 4.0  # scaled seconds per real second: a 2 s scaled wait is 0.5 s o
 SUCCESS, ESCALATION, ALREADY_DONE, FAILURE = 0, 1, 2, 3
 
 
-async def wait_for(cond: Callable[[], Awaitable[Any]], timeout: float = 10.0,
-                   what: str = "condition") -> Any:
-    """Poll ``cond`` until it returns something truthy; fail after ``timeout`` real seconds."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = await cond()
-        if value:
+async def poll(cond: Callable[[], Awaitable[Any]], what: str = "condition",
+                   limit_s: float = 10.0) -> Any:
+    """Poll ``cond`` until it returns something truthy; fail after ``limit_s`` real seconds."""
+    try:
+        async with asyncio.timeout(limit_s):
+            while not (value := await cond()):  # noqa: ASYNC110 - polls state in another task
+                await asyncio.sleep(0.02)
             return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.02)
+    except TimeoutError:
+        raise AssertionError(f"timed out after {limit_s} s waiting for {what}") from None
 
 
 @pytest.fixture
@@ -90,7 +88,7 @@ def daemon_factory(tmp_path: Path, sock_dir: Path) -> DaemonFactory:
                     raise AssertionError("daemon ended before it was ready")
                 return daemon.ready.is_set() and daemon.pose is not None
 
-            await wait_for(ready, what="daemon ready with a pose")
+            await poll(ready, what="daemon ready with a pose")
             yield daemon
         finally:
             daemon.stop.set()
@@ -231,7 +229,7 @@ async def test_stop_cancels_a_scheduled_start(daemon_factory: DaemonFactory) -> 
         await call(d, "stop", "trajectory")
         st = await call(d, "status")
         assert st["pending_start"] is None
-        await wait_for(lambda: asyncio.sleep(0, d.clock.wall() > at + 1.0), what="T passed")
+        await poll(lambda: asyncio.sleep(0, d.clock.wall() > at + 1.0), what="T passed")
         assert await mode_of(d) == "idle"
 
 
@@ -290,9 +288,6 @@ async def test_malformed_request_gets_a_failure_reply(daemon_factory: DaemonFact
         assert (await call(d, "start", "trajectory"))["exit_code"] == SUCCESS
 
 
-@pytest.mark.xfail(strict=True, reason="swarmd/control.py on_client: readline() raises "
-                   "ValueError past the stream limit (2 * MAX_REQUEST); it escapes, the client "
-                   "gets no reply and asyncio logs 'Unhandled exception in client_connected_cb'")
 async def test_oversized_request_line_gets_a_failure_reply(
         daemon_factory: DaemonFactory) -> None:
     """A request line far beyond the limit is answered FAILURE, and the daemon goes on."""
@@ -355,9 +350,6 @@ async def test_ctl_exit_status_is_the_reply_exit_code(daemon_factory: DaemonFact
     assert "nobody.sock" in err
 
 
-@pytest.mark.xfail(strict=True, reason="swarmd/daemon_cli.py _cmd_ctl: the sim vehicle's "
-                   "disturb reply has no exit_code, and the exit-code check returns 4 before "
-                   "the disturb branch is reached")
 async def test_ctl_disturb_exits_zero_on_success(daemon_factory: DaemonFactory) -> None:
     """`swarmd ctl disturb` exits 0 when the sim vehicle accepts it and 3 when it refuses."""
     async with daemon_factory() as d:
