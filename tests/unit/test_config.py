@@ -79,7 +79,8 @@ def test_example_config_comments_every_key() -> None:
 
 
 def test_drone_pair_is_a_loopback_udp_pair_on_the_thesis_mission() -> None:
-    """etc/drone1.toml and etc/drone2.toml fly etc/missions/thesis.toml, each sending to the other."""
+    """etc/drone1.toml and etc/drone2.toml fly etc/missions/thesis.toml, each sending to the
+    other's port."""
     c1 = load_config(ETC / "drone1.toml", env={})
     c2 = load_config(ETC / "drone2.toml", env={})
     assert (c1.drone.id, c2.drone.id) == ("drone1", "drone2")
@@ -154,7 +155,7 @@ def test_a_missing_mission_is_refused_by_check_config(tmp_path: Path) -> None:
     """check_config refuses a config whose mission file does not load, naming drone.mission."""
     p = write(tmp_path, MINIMAL)
     cfg = load_config(p, env={})
-    with pytest.raises(ConfigError, match="drone.mission") as info:
+    with pytest.raises(ConfigError, match=r"drone\.mission") as info:
         check_config(cfg)
     assert str(p) in str(info.value)
 
@@ -209,7 +210,7 @@ def test_bad_environment_value_names_the_variable(tmp_path: Path, var: str, valu
 
 def test_bad_cli_override_names_the_key(tmp_path: Path) -> None:
     """An out-of-range CLI override raises ConfigError naming the key."""
-    with pytest.raises(ConfigError, match="tick.time_scale"):
+    with pytest.raises(ConfigError, match=r"tick\.time_scale"):
         load_config(write(tmp_path, MINIMAL), env={}, overrides={"tick": {"time_scale": -1.0}})
 
 
