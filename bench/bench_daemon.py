@@ -42,9 +42,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def measure(folder: Path, record: bool, seconds: float) -> float:
-    ids = [f"drone{k + 1}" for k in range(NEIGHBOURS + 1)]
-    (folder / "mission.toml").write_text(mission_to_toml(thesis_preset(drones=NEIGHBOURS + 1)))
+async def measure(folder: Path, record: bool, seconds: float,
+                  neighbours: int = NEIGHBOURS) -> float:
+    ids = [f"drone{k + 1}" for k in range(neighbours + 1)]
+    (folder / "mission.toml").write_text(mission_to_toml(thesis_preset(drones=neighbours + 1)))
     port = free_port()
     sock_path = folder / f"d-{int(record)}.sock"
     cfg = folder / f"drone1-{int(record)}.toml"
@@ -115,15 +116,18 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--neighbours", type=int, default=NEIGHBOURS)
     args = ap.parse_args()
     results: dict[bool, list[float]] = {True: [], False: []}
     with tempfile.TemporaryDirectory(prefix="swb") as d:
         for _ in range(args.repeats):
             for rec in (False, True):
-                results[rec].append(asyncio.run(measure(Path(d), rec, args.seconds)))
+                results[rec].append(asyncio.run(measure(Path(d), rec, args.seconds,
+                                                        args.neighbours)))
     off = statistics.median(results[False])
     on = statistics.median(results[True])
-    print(f"daemon CPU per tick, {NEIGHBOURS} neighbours at {RATE:g} Hz, sim vehicle at 50 Hz")
+    print(f"daemon CPU per tick, {args.neighbours} neighbours at {RATE:g} Hz, "
+          "sim vehicle at 50 Hz")
     print(f"  recording off: median {off:7.1f} us  (runs: "
           f"{', '.join(f'{v:.0f}' for v in results[False])})")
     print(f"  recording on:  median {on:7.1f} us  (runs: "

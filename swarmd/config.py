@@ -119,21 +119,25 @@ def _section_types(cls: type) -> dict[str, Any]:
     return get_type_hints(cls)
 
 
-def _convert(value: Any, typ: Any, where: str) -> Any:
-    """Check/convert one value to the field type; ConfigError naming ``where`` otherwise."""
+def _convert(value: Any, typ: Any, where: str, text: bool = False) -> Any:
+    """Check/convert one value to the field type; ConfigError naming ``where`` otherwise.
+
+    Strings are parsed as numbers/booleans/lists only when ``text`` (environment variables);
+    in a TOML file a number must be written as a number.
+    """
     origin = get_origin(typ)
     if origin in (Union, types.UnionType):
         args = [a for a in get_args(typ) if a is not type(None)]
-        return _convert(value, args[0], where)
+        return _convert(value, args[0], where, text)
     if typ is bool:
         if isinstance(value, bool):
             return value
-        if isinstance(value, str) and value.lower() in ("1", "true", "yes", "on", "0", "false",
-                                                        "no", "off"):
+        if text and isinstance(value, str) and value.lower() in (
+                "1", "true", "yes", "on", "0", "false", "no", "off"):
             return value.lower() in ("1", "true", "yes", "on")
         raise ConfigError(f"{where}: expected true or false, got {value!r}")
     if typ is float:
-        if isinstance(value, str):
+        if text and isinstance(value, str):
             try:
                 value = float(value)
             except ValueError:
@@ -146,13 +150,13 @@ def _convert(value: Any, typ: Any, where: str) -> Any:
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
     if origin is tuple and get_args(typ)[0] is float:
-        if isinstance(value, str):
+        if text and isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
         if not isinstance(value, list):
             raise ConfigError(f"{where}: expected a list of numbers, got {value!r}")
         return tuple(_convert(v, float, f"{where}[{i}]") for i, v in enumerate(value))
     if origin is tuple:
-        if isinstance(value, str):
+        if text and isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise ConfigError(f"{where}: expected a list of strings, got {value!r}")
@@ -199,7 +203,7 @@ def build_config(raw: Mapping[str, Any], source: str = "<config>", base_dir: str
                                       f"{', '.join(hints)})")
                 if value is None:
                     continue
-                values[key] = _convert(value, hints[key], where)
+                values[key] = _convert(value, hints[key], where, origin == "environment")
         sections[name] = cls(**values)
     cfg = Config(**sections, source=source, base_dir=base_dir)
     _validate(cfg)
@@ -248,10 +252,15 @@ def _validate(cfg: Config) -> None:
     if cfg.control.autostart not in ("", "trajectory", "consensus"):
         raise bad("control.autostart", f"expected '', 'trajectory' or 'consensus', got "
                                        f"{cfg.control.autostart!r}")
-    if not cfg.recording.flush_interval_s > 0.0:
-        raise bad("recording.flush_interval_s", "must be > 0 s")
-    if not cfg.vehicle.pose_timeout_s > 0.0:
-        raise bad("vehicle.pose_timeout_s", "must be > 0 s")
+    for key, val in (("recording.flush_interval_s", cfg.recording.flush_interval_s),
+                     ("vehicle.pose_timeout_s", cfg.vehicle.pose_timeout_s)):
+        if not (math.isfinite(val) and val > 0.0):
+            raise bad(key, f"must be a finite number of seconds > 0, got {val!r}")
+    for key, val in (("tick.time_anchor", t.time_anchor), ("law.gamma_dot_d", law.gamma_dot_d),
+                     ("control.autostart_at", cfg.control.autostart_at),
+                     ("safety.max_start_distance_m", cfg.safety.max_start_distance_m)):
+        if not math.isfinite(val):
+            raise bad(key, f"must be a finite number, got {val!r}")
     if not cfg.safety.max_start_distance_m > 0.0:
         raise bad("safety.max_start_distance_m", "must be > 0 m")
     g = cfg.safety.geofence

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import stat
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
@@ -52,8 +53,9 @@ def parse_request(obj: Any) -> dict[str, Any]:
         if service not in {s.value for s in Service}:
             raise ControlError(f"service must be 'trajectory' or 'consensus', got {service!r}")
         at = obj.get("at")
-        if at is not None and (isinstance(at, bool) or not isinstance(at, (int, float))):
-            raise ControlError(f"'at' must be a unix time in seconds, got {at!r}")
+        if at is not None and (isinstance(at, bool) or not isinstance(at, (int, float))
+                               or not math.isfinite(at)):
+            raise ControlError(f"'at' must be a finite unix time in seconds, got {at!r}")
         return {"op": op, "service": service, **({"at": float(at)} if at is not None else {})}
     if op in ("status", "disturb"):
         return dict(obj)

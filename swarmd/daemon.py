@@ -3,15 +3,18 @@
     position intake   vehicle.poses()  -> latest pose
     gamma intake      transport        -> decode, validate -> neighbour table
     tick              absolute deadlines: latest pose + fresh neighbours -> law -> setpoint, gamma
-    setpoint output   newest setpoint  -> vehicle.send_setpoint
-    gamma output      newest gamma     -> encode -> transport.send
+    setpoint output   bounded setpoint -> vehicle.send_setpoint    (inline in the tick: the
+    gamma output      newest gamma     -> encode -> transport.send  plugin/transport streams it)
     control           Unix socket      -> mode machine -> reply
     recorder          every one of the above -> MCAP, flushed at least every second
     vehicle           the plugin's own work (physics, heartbeats, reconnection)
 
-The tick never awaits I/O: intake tasks only replace "latest" values and the output tasks are
-woken by events. A slow or dead transport or vehicle degrades (neighbours expire, the pose goes
-stale) but never stalls the tick. SIGTERM/SIGINT set the stop event; cancellation does the rest,
+The tick never awaits I/O: intake tasks only replace "latest" values, and both outputs are
+plain non-blocking calls by contract (the plugin keeps its own stream alive, the transport
+queues). Measured here, each extra event-loop iteration costs 50-150 us of CPU, so the tick
+does its outputs in its own iteration rather than waking two more tasks. A slow or dead
+transport or vehicle degrades (neighbours expire, the pose goes stale) but never stalls the
+tick. SIGTERM/SIGINT set the stop event; cancellation does the rest,
 the MCAP file is finished under a timeout, and a second signal exits at once.
 """
 
@@ -139,9 +142,6 @@ class Daemon:
         self.tick_stats = TickStats()
         self.counters = Counters()
         self.stop = asyncio.Event()
-        self._sp_ready = asyncio.Event()
-        self._tx_ready = asyncio.Event()
-        self._tx_msg: GammaMessage | None = None
         self._signals = 0
         self.transport: Transport | None = None
         self.vehicle: Vehicle | None = None
@@ -154,7 +154,7 @@ class Daemon:
         self.fence = Fence(lo=(g[0], g[1], g[2]) if g else (-inf, -inf, -inf),
                            hi=(g[3], g[4], g[5]) if g else (inf, inf, inf),
                            max_step_m=sf.max_step_m, max_speed=sf.max_speed)
-        self.socket_path = Path(cfg.control.socket.replace("{drone}", cfg.drone.id))
+        self.socket_path = cfg.resolve_path(cfg.control.socket)
         self._autostart_done = not cfg.control.autostart
 
     # ----------------------------------------------------------------- recording helpers
@@ -241,6 +241,9 @@ class Daemon:
     def apply(self, service: Service, start: bool, source: str) -> Reply:
         """Apply one service call now (used by control and by scheduled starts)."""
         fail = self._start_failure(service) if start else None
+        if not start and self.pending is not None and self.mode is Mode.IDLE:
+            self.pending = None
+            return Reply(True, ExitCode.SUCCESS, Mode.IDLE, "cancelled the scheduled start")
         reply = request(self.mode, service, start, fail)
         if reply.restart:
             self.state = initial_state(self.gains)
@@ -334,18 +337,20 @@ class Daemon:
             dt = 0.0 if self.last_step is None else now - self.last_step
             self.last_step = now
             p = self.pose
-            r = step(self.traj, st, self.gains, dt, p.x, p.y, p.z, gammas,
-                     mode is Mode.CONSENSUS, self.lead_s)
+            # refer the measured position to the tick instant, as the neighbours' gamma is
+            age = now - p.t_mono
+            if not 0.0 <= age <= self.cfg.vehicle.pose_timeout_s:
+                age = 0.0
+            r = step(self.traj, st, self.gains, dt, p.x + p.vx * age, p.y + p.vy * age,
+                     p.z + p.vz * age, gammas, mode is Mode.CONSENSUS, self.lead_s)
             self.state = st = r.state
             alpha, nterm, ex, ey, ez, ep = r.alpha, r.neighbour_term, r.ex, r.ey, r.ez, r.e_p
-            self.setpoint = Setpoint(r.x, r.y, r.z, r.yaw, r.vx, r.vy, r.vz, r.yaw_rate)
-            self._sp_ready.set()
+            self._send_setpoint(Setpoint(r.x, r.y, r.z, r.yaw, r.vx, r.vy, r.vz, r.yaw_rate))
             if mode is Mode.CONSENSUS:
                 self.seq += 1
-                self._tx_msg = GammaMessage(self.cfg.drone.id, self.mission_id, self.epoch,
-                                            self.seq, self.clock.wall(), st.gamma, st.gamma_dot,
-                                            int(mode))
-                self._tx_ready.set()
+                self._send_gamma(GammaMessage(self.cfg.drone.id, self.mission_id, self.epoch,
+                                              self.seq, self.clock.wall(), st.gamma,
+                                              st.gamma_dot, int(mode)))
             if r.done:
                 self.arrived_wall = self.clock.wall()
                 self.hold = Setpoint(r.x, r.y, r.z, r.yaw, 0.0, 0.0, 0.0, 0.0)
@@ -355,8 +360,7 @@ class Daemon:
                     asyncio.get_running_loop().call_later(
                         self.clock.to_real_delay(1.0), self.stop.set)
         elif self.hold is not None:
-            self.setpoint = self.hold
-            self._sp_ready.set()
+            self._send_setpoint(self.hold)
         ts = self.tick_stats
         ts.ticks += 1
         ts.last_lateness_s = lateness
@@ -440,46 +444,44 @@ class Daemon:
             if ev is not None:
                 self._rec_event(ev, now)
 
-    async def _setpoint_output(self, vehicle: Vehicle) -> None:
-        while True:
-            await self._sp_ready.wait()
-            self._sp_ready.clear()
-            sp = self.setpoint
-            if sp is None:
-                continue
-            pose = self.pose
-            b = bound_setpoint(sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, self.fence,
-                               None if pose is None else (pose.x, pose.y, pose.z))
-            if b.bounded:
-                sp = Setpoint(b.x, b.y, b.z, sp.yaw, b.vx, b.vy, b.vz, sp.yaw_rate)
-                self.counters.bounded += 1
-            vehicle.send_setpoint(sp)
-            self.counters.setpoints += 1
-            rec = self.recorder
-            if rec is not None:
-                rec.setpoint(self.clock.wall_ns(), sp.x, sp.y, sp.z, sp.yaw, sp.vx, sp.vy, sp.vz,
-                             sp.yaw_rate, b.bounded, b.reason, self.frame_id)
+    # Setpoint output and gamma output run inline from the tick: vehicle.send_setpoint and
+    # transport.send are plain non-blocking functions by contract (they only hand the data on),
+    # and a task per output cost two extra event-loop iterations per tick, each an epoll call
+    # that costs ~50-150 us of CPU on these machines (bench/bench_loop.py).
+    def _send_setpoint(self, sp: Setpoint) -> None:
+        vehicle = self.vehicle
+        if vehicle is None:
+            return
+        pose = self.pose
+        b = bound_setpoint(sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, self.fence,
+                           None if pose is None else (pose.x, pose.y, pose.z))
+        if b.bounded:
+            sp = Setpoint(b.x, b.y, b.z, sp.yaw, b.vx, b.vy, b.vz, sp.yaw_rate)
+            self.counters.bounded += 1
+        self.setpoint = sp
+        vehicle.send_setpoint(sp)
+        self.counters.setpoints += 1
+        rec = self.recorder
+        if rec is not None:
+            rec.setpoint(self.clock.wall_ns(), sp.x, sp.y, sp.z, sp.yaw, sp.vx, sp.vy, sp.vz,
+                         sp.yaw_rate, b.bounded, b.reason, self.frame_id)
 
-    async def _gamma_output(self, transport: Transport) -> None:
-        codec = self.codec
-        while True:
-            await self._tx_ready.wait()
-            self._tx_ready.clear()
-            msg = self._tx_msg
-            if msg is None:
-                continue
-            try:
-                frame = codec.encode(msg)
-            except WireError as exc:  # a non-finite or out-of-range gamma: never send it
-                self.counters.reject("tx_" + exc.reason)
-                log.error("gamma_not_sent", reason=exc.reason, gamma=msg.gamma)
-                continue
-            transport.send(frame)
-            self.counters.tx_frames += 1
-            rec = self.recorder
-            if rec is not None:
-                rec.gamma_tx(self.clock.wall_ns(), msg.sender, msg.mission, msg.epoch, msg.seq,
-                             msg.sent_at, msg.gamma, msg.gamma_dot, msg.mode)
+    def _send_gamma(self, msg: GammaMessage) -> None:
+        transport = self.transport
+        if transport is None:
+            return
+        try:
+            frame = self.codec.encode(msg)
+        except WireError as exc:  # a non-finite or out-of-range gamma: never send it
+            self.counters.reject("tx_" + exc.reason)
+            log.error("gamma_not_sent", reason=exc.reason, gamma=msg.gamma)
+            return
+        transport.send(frame)
+        self.counters.tx_frames += 1
+        rec = self.recorder
+        if rec is not None:
+            rec.gamma_tx(self.clock.wall_ns(), msg.sender, msg.mission, msg.epoch, msg.seq,
+                         msg.sent_at, msg.gamma, msg.gamma_dot, msg.mode)
 
     async def _status_loop(self) -> None:
         while True:
@@ -560,8 +562,6 @@ class Daemon:
                         tg.create_task(self._position_intake(vehicle), name="position_intake")
                         tg.create_task(self._gamma_intake(transport), name="gamma_intake")
                         tg.create_task(self._tick_loop(), name="tick")
-                        tg.create_task(self._setpoint_output(vehicle), name="setpoint_output")
-                        tg.create_task(self._gamma_output(transport), name="gamma_output")
                         tg.create_task(self._status_loop(), name="status")
                         if self.recorder is not None:
                             tg.create_task(self.recorder.run(self.stop), name="recorder")

@@ -163,7 +163,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
             a.add_argument("--at", type=float, help="unix time to start at (swarm-wide start)")
         else:
             a.set_defaults(at=None)
-    csub.add_parser("status")
+    st = csub.add_parser("status")
+    st.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                    help="print the raw reply")
     d = csub.add_parser("disturb", help="disturb a sim:// vehicle now")
     d.add_argument("kind", choices=("stop", "reverse", "push"))
     d.add_argument("--for", dest="duration", type=float, default=8.0)

@@ -275,6 +275,10 @@ def run_demo(opts: DemoOptions) -> int:
     if len(mission.drones) < opts.drones:
         raise SwarmdError(f"--drones {opts.drones}: the mission has {len(mission.drones)} drones")
     out = Path(opts.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    old = sorted(out.glob("*.mcap")) if out.is_dir() else []
+    if old:
+        raise SwarmdError(f"{out} already holds recordings ({old[0].name}...): choose another "
+                          "--out, or remove them")
     out.mkdir(parents=True, exist_ok=True)
     sock_dir = out if len(str(out)) < 80 else Path(tempfile.mkdtemp(prefix="swarmd-"))
     clock = Clock(opts.time_scale)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from swarmd.config import SECTIONS, Config, load_config
+from swarmd.config import SECTIONS, Config, build_config, load_config
 from swarmd.daemon import check_config
 from swarmd.errors import ConfigError
 
@@ -245,3 +245,24 @@ def test_run_with_a_missing_mission_exits_nonzero(tmp_path: Path) -> None:
     assert proc.returncode != 0
     assert "drone.mission" in proc.stderr
     assert not sock.exists()
+
+
+@pytest.mark.parametrize(("section", "key", "value"), [
+    ("tick", "rate_hz", "20"), ("neighbours", "predict", "true"),
+    ("tick", "time_anchor", math.inf), ("recording", "flush_interval_s", math.inf),
+    ("law", "gamma_dot_d", math.inf), ("vehicle", "pose_timeout_s", math.inf),
+])
+def test_file_values_must_have_their_type_and_be_finite(section: str, key: str,
+                                                        value: object) -> None:
+    """In a file, numbers written as strings and infinite times are refused, naming the key."""
+    raw = {"drone": {"id": "d1", "mission": "m.toml"}, section: {key: value}}
+    with pytest.raises(ConfigError, match=rf"{section}\.{key}"):
+        build_config(raw, "f.toml")
+
+
+def test_environment_strings_are_parsed() -> None:
+    """SWARMD_* variables are text, so they are parsed into the key's type."""
+    raw = {"drone": {"id": "d1", "mission": "m.toml"}}
+    cfg = build_config(raw, "f.toml", env={"SWARMD_TICK_RATE_HZ": "25",
+                                           "SWARMD_NEIGHBOURS_PREDICT": "true"})
+    assert cfg.tick.rate_hz == 25.0 and cfg.neighbours.predict is True

@@ -358,3 +358,34 @@ async def test_ctl_disturb_exits_zero_on_success(daemon_factory: DaemonFactory) 
         await call(d, "start", "trajectory")
         rc, out, _ = await ctl(d.socket_path, "disturb", "stop", "--for", "1")
         assert rc == 0, out
+
+
+async def test_stop_before_a_scheduled_start_answers_success(daemon_factory: DaemonFactory) -> None:
+    """A stop before a scheduled start answers SUCCESS and the start never happens."""
+    async with daemon_factory() as d:
+        at = d.clock.wall() + 3600.0
+        assert (await call(d, "start", "consensus", at=at))["exit_code"] == SUCCESS
+        reply = await call(d, "stop", "consensus")
+        assert reply["exit_code"] == SUCCESS and "cancel" in reply["reason"]
+        st = await call(d, "status")
+        assert st["pending_start"] is None and st["mode"] == "idle"
+
+
+@pytest.mark.parametrize("at", ["NaN", "Infinity"])
+async def test_non_finite_start_time_is_refused(daemon_factory: DaemonFactory, at: str) -> None:
+    """A start 'at' NaN or Infinity is a bad request (FAILURE), not a start now or never."""
+    async with daemon_factory() as d:
+        raw = await raw_exchange(d.socket_path,
+                                 b'{"op": "start", "service": "consensus", "at": ' +
+                                 at.encode() + b"}\n")
+        reply = json.loads(raw)
+        assert reply["exit_code"] == FAILURE and "finite" in reply["reason"]
+        assert (await call(d, "status"))["mode"] == "idle"
+
+
+async def test_ctl_status_accepts_json_after_the_action(daemon_factory: DaemonFactory) -> None:
+    """`swarmd ctl -s S status --json` prints the raw reply as JSON."""
+    async with daemon_factory() as d:
+        rc, out, _ = await ctl(d.socket_path, "status", "--json")
+        assert rc == SUCCESS
+        assert json.loads(out)["drone"] == d.cfg.drone.id
