@@ -8,7 +8,7 @@ tick within half a second), computed on a common 20 Hz grid with linear interpol
 from __future__ import annotations
 
 from bisect import bisect_left
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ def gamma_series(path: Path, since_wall: float) -> tuple[list[float], list[float
     return ts, gs, stream.truncated
 
 
-def _interp(ts: list[float], gs: list[float], t: float) -> float | None:
+def _interp(ts: Sequence[float], gs: Sequence[float], t: float) -> float | None:
     if not ts or t < ts[0] - PRESENT_GAP_S or t > ts[-1] + PRESENT_GAP_S:
         return None
     k = bisect_left(ts, t)
@@ -52,23 +52,37 @@ def _interp(ts: list[float], gs: list[float], t: float) -> float | None:
 def coordination_from_files(files: Mapping[str, Path], since_wall: float) -> dict[str, Any]:
     """Max and final coordination error over the drones' files, from ``since_wall`` on."""
     series = {d: gamma_series(p, since_wall) for d, p in files.items() if p.exists()}
-    ends = [s[0][-1] for s in series.values() if s[0]]
+    out = coordination_error({d: (s[0], s[1]) for d, s in series.items()}, since_wall)
+    out["truncated"] = [d for d, s in series.items() if s[2]]
+    return out
+
+
+def coordination_error(series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+                       since_wall: float) -> dict[str, Any]:
+    """Coordination error on a GRID_S grid from (wall times, gammas) per drone (times rise).
+
+    ``times`` in the result are relative to ``since_wall``; a drone counts at a grid time when
+    it has ticks within PRESENT_GAP_S around it.
+    """
+    ends = [s[0][-1] for s in series.values() if len(s[0])]
     if not ends:
         return {"max_coordination_error_s": 0.0, "final_coordination_error_s": 0.0,
-                "times": [], "errors": [], "truncated": []}
+                "times": [], "errors": []}
     t_end = max(ends)
+    lists = [(list(ts), list(gs)) for ts, gs in series.values() if len(ts)]
     times: list[float] = []
     errors: list[float] = []
+    k = 0
     t = since_wall
     while t <= t_end:
-        vals = [v for ts, gs, _ in series.values() if (v := _interp(ts, gs, t)) is not None]
+        vals = [v for ts, gs in lists if (v := _interp(ts, gs, t)) is not None]
         if len(vals) >= 2:
             times.append(t - since_wall)
             errors.append(max(vals) - min(vals))
-        t += GRID_S
+        k += 1
+        t = since_wall + k * GRID_S
     return {
         "max_coordination_error_s": max(errors, default=0.0),
         "final_coordination_error_s": errors[-1] if errors else 0.0,
         "times": times, "errors": errors,
-        "truncated": [d for d, s in series.items() if s[2]],
     }
