@@ -90,3 +90,33 @@ def test_demo_trajectory_stop_does_not_coordinate(tmp_path: Path) -> None:
     for row in summary["drones"]:
         assert abs(row["arrival_s"] - sim["arrival_s"][row["drone"]]) <= ARRIVAL_TOLERANCE_S, row
         assert row["sent"] == 0, row  # trajectory following alone sends no gamma
+
+
+def test_ctrl_c_stops_every_child_cleanly(tmp_path: Path) -> None:
+    """SIGINT to `swarmd demo` mid-mission stops every daemon with SIGTERM: each exits cleanly."""
+    import signal
+    import time
+
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "swarmd.cli", "demo", "--time-scale",
+                             str(TIME_SCALE), "--out", str(out), "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=_env(), stdin=subprocess.DEVNULL)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 60
+    for line in proc.stdout:  # wait until the mission is flying
+        if "t=" in line and "gamma" in line and " 0.00 s" not in line:
+            break
+        assert time.monotonic() < deadline, "no progress line"
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, rest
+    for did in ("drone1", "drone2"):
+        log = (out / f"{did}.log").read_text()
+        assert "shutdown_complete" in log, log[-2000:]
+    from swarmd.recorder import read_messages
+
+    for did in ("drone1", "drone2"):
+        stream = read_messages(out / f"{did}.mcap")
+        assert any(ch == "/tick" for ch, _, _ in stream)
+        assert not stream.truncated  # finished by a clean shutdown, not cut off
