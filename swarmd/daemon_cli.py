@@ -125,7 +125,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     configure_logging("warning")
     opts = DemoOptions(scenario=args.scenario, drones=args.drones, mode=args.mode,
                        time_scale=args.time_scale, mission=args.mission, out=args.out,
-                       rate_hz=args.rate, transport=args.transport, quiet=args.quiet)
+                       rate_hz=args.rate, transport=args.transport, quiet=args.quiet,
+                       plots=not args.no_plots)
     return run_demo(opts)
 
 
@@ -186,5 +187,5 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     m.add_argument("--out", help="output folder (default: runs/demo-<time>)")
     m.add_argument("--quiet", action="store_true", help="no progress lines")
     m.add_argument("--no-plots", action="store_true",
-                   help="do not write PNG plots (plots arrive with `swarmd log plot`)")
+                   help="do not write the PNG plots (`swarmd log plot`) into OUT/plots")
     m.set_defaults(func=_cmd_demo)

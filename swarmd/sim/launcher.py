@@ -46,6 +46,7 @@ class DemoOptions:
     timeout_s: float | None = None
     kill: str | None = None  # drone id to SIGKILL mid-mission (tests)
     kill_at_s: float = 15.0
+    plots: bool = True  # write the `swarmd log plot` figures into <out>/plots
 
 
 def free_udp_ports(n: int) -> list[int]:
@@ -263,6 +264,18 @@ def print_summary(s: dict[str, Any]) -> None:
     print(f"configs, MCAP files, logs: {s['out']}")
 
 
+def _write_plots(files: list[Path], folder: Path) -> None:
+    """The run's figures (swarmd.analysis.plots); without matplotlib, a note naming the extra."""
+    from swarmd.analysis.plots import plot_files
+
+    try:
+        written = plot_files([f for f in files if f.exists()], folder)
+    except SwarmdError as exc:
+        print(f"plots not written: {exc}", file=sys.stderr)
+        return
+    print(f"plots ({len(written)} PNG files):  {folder}")
+
+
 def run_demo(opts: DemoOptions) -> int:
     if opts.drones < 1:
         raise SwarmdError("--drones must be >= 1")
@@ -296,4 +309,6 @@ def run_demo(opts: DemoOptions) -> int:
     summary.update(scenario=opts.scenario, mode=opts.mode, time_scale=opts.time_scale)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary)
+    if opts.plots:
+        _write_plots([out / f"{d}.mcap" for d in ids], out / "plots")
     return 0
