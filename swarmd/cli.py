@@ -20,6 +20,7 @@ _GROUPS = (
     "swarmd.traj_cli",
     "swarmd.sim.cli",
     "swarmd.daemon_cli",
+    "swarmd.sim.autopilot_cli",
     "swarmd.analysis.cli",
 )
 
