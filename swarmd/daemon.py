@@ -45,6 +45,7 @@ from swarmd.errors import ConfigError, WireError
 from swarmd.logsink import SINKS
 from swarmd.plugins.base import Pose, Setpoint, Vehicle, VehicleContext, open_vehicle
 from swarmd.recorder import Recorder, structlog_to_recorder
+from swarmd.sdnotify import Notifier
 from swarmd.transports.base import Transport, TransportContext, open_transport
 from swarmd.wire import Codec, GammaMessage, load_key
 
@@ -109,8 +110,12 @@ class Daemon:
     """One drone's daemon. ``run()`` returns when stopped; everything it opens it closes."""
 
     def __init__(self, cfg: Config, *, mission: Mission | None = None,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, notifier: Notifier | None = None) -> None:
         self.cfg = cfg
+        # systemd's sd_notify (READY, WATCHDOG from the tick, STATUS, STOPPING); None when
+        # NOTIFY_SOCKET is unset, so the tick pays one attribute test
+        sd = notifier if notifier is not None else Notifier()
+        self.sd: Notifier | None = sd if sd.enabled else None
         self.clock = clock or Clock(cfg.tick.time_scale, cfg.tick.time_anchor or None)
         mpath = cfg.resolve_path(cfg.drone.mission)
         self.mission = mission or load_mission(mpath)
@@ -361,6 +366,8 @@ class Daemon:
                         self.clock.to_real_delay(1.0), self.stop.set)
         elif self.hold is not None:
             self._send_setpoint(self.hold)
+        if self.sd is not None:
+            self.sd.watchdog()  # from the tick: a stalled tick stops the pings
         ts = self.tick_stats
         ts.ticks += 1
         ts.last_lateness_s = lateness
@@ -497,6 +504,14 @@ class Daemon:
                 self._rec("/vehicle", {"connected": vs.connected, "armed": vs.armed,
                                        "mode": vs.mode, "link_alive": vs.link_alive,
                                        "pose_age_s": age, "flavour": vs.flavour})
+            if self.sd is not None:
+                self.sd.status(self._sd_status())
+
+    def _sd_status(self) -> str:
+        ts = self.tick_stats
+        return (f"mode {self.mode.label} gamma {self.state.gamma:.2f}/{self.traj.duration:.2f} s"
+                f" neighbours {len(self.table.snapshot(self.clock.monotonic()))}"
+                f" ticks {ts.ticks} late {ts.late} skipped {ts.skipped}")
 
     async def _wait_stop(self) -> None:
         await self.stop.wait()
@@ -555,6 +570,8 @@ class Daemon:
                          duration_s=self.traj.duration, rate_hz=cfg.tick.rate_hz,
                          time_scale=self.clock.scale)
                 self.ready.set()
+                if self.sd is not None:
+                    self.sd.ready(self._sd_status())
                 try:
                     async with asyncio.TaskGroup() as tg:
                         tg.create_task(self._wait_stop(), name="shutdown")
@@ -568,6 +585,9 @@ class Daemon:
                 except* ShutdownRequested:
                     log.info("shutdown", mode=self.mode.label, gamma=round(self.state.gamma, 3))
         finally:
+            if self.sd is not None:
+                self.sd.stopping(f"stopping: {self._sd_status()}")
+                self.sd.close()
             if sink is not None:
                 SINKS.remove(sink)
             if self.recorder is not None:
