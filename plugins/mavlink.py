@@ -709,6 +709,10 @@ class MavlinkVehicle:
         assert flavour is not None
         if self.offboard in (PX4, ARDUPILOT) and self.offboard != flavour:
             raise ProcedureError(f"offboard={self.offboard} but the autopilot is {flavour}")
+        if flavour == ARDUPILOT:  # no local position before the EKF has an origin
+            self._step("waiting_ekf")
+            await self._wait_for(lambda: self.state.extra["ekf_ok"] is True, self.ekf_timeout,
+                                 "EKF_STATUS_REPORT with a usable position")
         self._step("waiting_pose")
         await self._wait_for(lambda: self._latest is not None, self.ekf_timeout,
                              "LOCAL_POSITION_NED")
@@ -721,9 +725,6 @@ class MavlinkVehicle:
             self._step("set_mode")
             await self._set_mode("OFFBOARD")
         else:
-            self._step("waiting_ekf")
-            await self._wait_for(lambda: self.state.extra["ekf_ok"] is True, self.ekf_timeout,
-                                 "EKF_STATUS_REPORT with a usable position")
             self._step("set_mode")
             await self._set_mode("GUIDED")
         self.entered = True

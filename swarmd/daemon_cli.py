@@ -126,7 +126,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     opts = DemoOptions(scenario=args.scenario, drones=args.drones, mode=args.mode,
                        time_scale=args.time_scale, mission=args.mission, out=args.out,
                        rate_hz=args.rate, transport=args.transport, quiet=args.quiet,
-                       plots=not args.no_plots)
+                       plots=not args.no_plots, vehicle=args.vehicle, flavour=args.flavour)
     return run_demo(opts)
 
 
@@ -186,6 +186,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     m.add_argument("--transport", choices=("udp",), default="udp")
     m.add_argument("--out", help="output folder (default: runs/demo-<time>)")
     m.add_argument("--quiet", action="store_true", help="no progress lines")
+    m.add_argument("--vehicle", choices=("sim", "mavlink"), default="sim",
+                   help="sim: sim:// in each daemon; mavlink: each daemon flies its own "
+                   "`swarmd sim-autopilot` over MAVLink (armed and taken off by the plugin)")
+    m.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4",
+                   help="the sim-autopilots' flavour with --vehicle mavlink (default px4)")
     m.add_argument("--no-plots", action="store_true",
                    help="do not write the PNG plots (`swarmd log plot`) into OUT/plots")
     m.set_defaults(func=_cmd_demo)

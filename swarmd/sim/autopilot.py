@@ -75,6 +75,7 @@ log = structlog.get_logger("swarmd.sim.autopilot")
 FORCE_DISARM = 21196
 LAND_SPEED = 0.7
 GROUND_EPS = 0.05
+TAKEOFF_DONE_M = 0.2  # NAV_TAKEOFF is complete within this of its altitude
 HOLD_MODES = {"AUTO.LOITER", "POSCTL", "ALTCTL", "AUTO.READY", "LOITER", "BRAKE", "POSHOLD",
               "ALT_HOLD", "STABILIZE"}
 DISTURB_KINDS = {1: "stop", 2: "reverse", 3: "push"}
@@ -422,7 +423,7 @@ class SimAutopilot:
     def _supervise(self, now: float) -> None:
         up = self.ground_d - float(self.model.p[0][2])
         if self.flavour == ARDUPILOT and self.takeoff_alt is not None and not self.airborne \
-                and abs(up - self.takeoff_alt) <= 0.1:
+                and abs(up - self.takeoff_alt) <= TAKEOFF_DONE_M:
             self.airborne = True
             self._event("takeoff complete")
         if self.flavour == PX4 and self.armed:

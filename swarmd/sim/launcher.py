@@ -47,6 +47,8 @@ class DemoOptions:
     kill: str | None = None  # drone id to SIGKILL mid-mission (tests)
     kill_at_s: float = 15.0
     plots: bool = True  # write the `swarmd log plot` figures into <out>/plots
+    vehicle: str = "sim"  # "sim" (sim://) or "mavlink": one `swarmd sim-autopilot` per drone
+    flavour: str = "px4"  # the sim-autopilot's flavour with vehicle="mavlink"
 
 
 def free_udp_ports(n: int) -> list[int]:
@@ -76,12 +78,17 @@ def write_configs(opts: DemoOptions, mission: Mission, out: Path, sock_dir: Path
     out.mkdir(parents=True, exist_ok=True)
     (out / "mission.toml").write_text(mission_to_toml(mission))
     ids = mission.ids[: opts.drones]
-    ports = free_udp_ports(len(ids))
+    mav = opts.vehicle == "mavlink"
+    ports = free_udp_ports(len(ids) * (2 if mav else 1))
     paths = []
+    autopilots: dict[str, list[str]] = {}
     for i, did in enumerate(ids):
         peers = "&".join(f"peer=127.0.0.1:{ports[j]}" for j in range(len(ids)) if j != i)
         url = f"udp://127.0.0.1:{ports[i]}" + (f"?{peers}" if peers else "")
         vehicle = "sim://?rate=50" + (_disturb_query(opts.scenario) if i == 0 else "")
+        if mav:  # --vehicle mavlink: the drone's own sim-autopilot, started on the ground
+            vehicle, autopilots[did] = _mavlink_vehicle(opts, mission, did, ports[len(ids) + i],
+                                                        anchor, i == 0)
         text = f"""# written by swarmd demo ({opts.scenario}, {opts.mode}); see etc/swarmd.toml
 [drone]
 id = "{did}"
@@ -109,7 +116,30 @@ socket = "{sock_dir / (did + '.sock')}"
         p = out / f"{did}.toml"
         p.write_text(text)
         paths.append(p)
+    if mav:
+        (out / "autopilots.json").write_text(json.dumps(autopilots, indent=2) + "\n")
     return paths
+
+
+def _mavlink_vehicle(opts: DemoOptions, mission: Mission, did: str, port: int, anchor: float,
+                     disturbed: bool) -> tuple[str, list[str]]:
+    """The mavlink+udp:// URL of one drone and the `swarmd sim-autopilot` arguments of its
+    autopilot: on the ground below the trajectory's start, armed, switched and climbed by the
+    plugin's procedure, landed when the daemon stops."""
+    from swarmd.core.trajectory import enu_to_ned
+
+    s = mission.drone(did).trajectory.start
+    if mission.frame.upper() == "ENU":
+        n, e, _, yaw = enu_to_ned(s.x, s.y, 0.0, s.yaw)
+    else:
+        n, e, yaw = s.x, s.y, s.yaw
+    url = (f"mavlink+udp://127.0.0.1:0?peer=127.0.0.1:{port}&offboard={opts.flavour}"
+           "&arm=true&takeoff=true&land_at_end=land"
+           + (_disturb_query(opts.scenario) if disturbed else ""))
+    args = ["sim-autopilot", "--flavour", opts.flavour, "--listen", f"udp://127.0.0.1:{port}",
+            "--start", f"{n!r},{e!r},0.0", "--yaw", repr(yaw),
+            "--time-scale", repr(opts.time_scale), "--time-anchor", repr(anchor)]
+    return url, args
 
 
 async def _wait_ready(socks: list[Path], procs: list[subprocess.Popen[bytes]],
@@ -123,7 +153,11 @@ async def _wait_ready(socks: list[Path], procs: list[subprocess.Popen[bytes]],
                                   f"{procs[i].returncode}; see its log")
             with contextlib.suppress(SwarmdError):
                 st = await request(socks[i], {"op": "status"}, timeout=1.0)
-                if st.get("pose_age_s") is not None:
+                proc = st.get("vehicle", {}).get("procedure", "done")  # mavlink: the arming
+                if proc == "failed":
+                    raise SwarmdError(f"{socks[i].stem}: entering external control failed: "
+                                      f"{st['vehicle'].get('procedure_error')}")
+                if st.get("pose_age_s") is not None and proc in ("done", "idle"):
                     pending.discard(i)
         if time.monotonic() > deadline:
             raise SwarmdError(f"daemons not ready after {timeout:.0f} s: "
@@ -159,8 +193,17 @@ async def _fly(opts: DemoOptions, ids: list[str], cfgs: list[Path], socks: list[
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     procs: list[subprocess.Popen[bytes]] = []
+    aps: list[subprocess.Popen[bytes]] = []  # --vehicle mavlink: the sim-autopilots
     logs = []
     try:
+        ap_file = out / "autopilots.json"
+        for did, ap_args in (json.loads(ap_file.read_text()) if ap_file.exists() else {}).items():
+            f = (out / f"{did}.autopilot.log").open("wb")
+            logs.append(f)
+            aps.append(subprocess.Popen(  # noqa: ASYNC220 - Popen returns at once
+                [sys.executable, "-m", "swarmd.cli", *ap_args], stdout=f,
+                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                start_new_session=True))
         for did, cfg in zip(ids, cfgs, strict=True):
             f = (out / f"{did}.log").open("wb")
             logs.append(f)
@@ -210,6 +253,7 @@ async def _fly(opts: DemoOptions, ids: list[str], cfgs: list[Path], socks: list[
         return {"start_at": start_at, "statuses": final, "killed": [ids[k] for k in killed]}
     finally:
         _stop(procs)
+        _stop(aps)
         for f in logs:
             f.close()
         for i, p in enumerate(procs):
