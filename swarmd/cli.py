@@ -22,6 +22,7 @@ _GROUPS = (
     "swarmd.daemon_cli",
     "swarmd.sim.autopilot_cli",
     "swarmd.analysis.cli",
+    "swarmd.service_cli",
 )
 
 EXIT_ERROR = 2
