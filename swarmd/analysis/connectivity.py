@@ -120,8 +120,11 @@ def mu_for_window(points: Any, laps: Sequence[Any], n: int, window_s: float,
         k = np.clip(np.searchsorted(points, ts, side="right") - 1, 0, len(laps) - 1)
         return cum[k] + m[k] * (ts - points[k])[:, None, None]
 
-    lam = np.linalg.eigvalsh((integral(starts + window_s) - integral(starts))
-                             / (n * window_s))[:, 0]
+    lam = np.empty(len(starts))
+    for k in range(0, len(starts), 4096):  # in blocks: memory stays small for long phases
+        s = starts[k:k + 4096]
+        lam[k:k + 4096] = np.linalg.eigvalsh((integral(s + window_s) - integral(s))
+                                             / (n * window_s))[:, 0]
     worst = int(np.argmin(lam))
     return {"window_s": window_s, "mu": float(max(lam[worst], 0.0)),
             "worst_at_s": float(starts[worst]), "windows": len(starts),
