@@ -1,0 +1,277 @@
+"""Multi-host: one network namespace per drone, running exactly what etc/compose.yaml runs.
+
+The test builds the compose network by hand: a "switch" namespace holding a bridge, and one
+namespace per drone service joined to it by a veth pair, with the service's fixed
+``ipv4_address`` (10.213.7.0/24) on its ``eth0``. Nothing is added to the root namespace: the
+addresses exist only inside these namespaces, and deleting the namespaces removes every link.
+All names start with ``swt-`` and a random suffix; stale ones from an earlier run are deleted
+first, and everything is deleted in ``finally``.
+
+Each daemon is started as the compose file starts it: the image's ENTRYPOINT plus the service's
+``command``, container paths mapped to the repository through the service's bind mounts, the
+image's ENV plus the service's ``environment`` (``${SWARMD_START_AT}`` given the swarm-wide
+start). The only test-side differences: ``swarmd`` is ``python -m swarmd.cli``; the control
+socket and the records go to temporary paths (the namespaces share one filesystem); and the
+clock runs TIME_SCALE times faster (SWARMD_TICK_TIME_SCALE / _ANCHOR) to keep the test short.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+from swarmd.clock import Clock
+from swarmd.control import request
+from swarmd.errors import SwarmdError
+from swarmd.recorder import read_messages
+
+pytestmark = [
+    pytest.mark.timeout(120),
+    pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root (CI runs as root)"),
+    pytest.mark.skipif(shutil.which("ip") is None, reason="iproute2 (ip) not installed"),
+]
+
+PREFIX = "swt-"
+TIME_SCALE = 5.0
+START_IN_S = 5.0  # real seconds from launch to the swarm-wide start
+CUT_AT_S = 15.0  # mission time (scaled s) at which the victim's link goes down
+VICTIM = "drone3"
+EXPIRY_S = 0.5  # neighbours.expiry_s, the default
+HERE = Path(__file__).resolve().parent
+
+
+def _container_files() -> ModuleType:
+    """tests/unit/test_container_files.py: the compose/Dockerfile readers."""
+    path = HERE.parent / "unit" / "test_container_files.py"
+    spec = importlib.util.spec_from_file_location("swarmd_test_container_files", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+cf = _container_files()
+
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    r = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+    if check and r.returncode != 0:
+        raise AssertionError(f"ip {' '.join(args)}: {r.stderr.strip()}")
+    return r
+
+
+def namespaces() -> list[str]:
+    return [line.split()[0] for line in ip("netns", "list").stdout.splitlines() if line.strip()]
+
+
+def delete_stale() -> None:
+    for ns in namespaces():
+        if ns.startswith(PREFIX):
+            ip("netns", "del", ns, check=False)
+
+
+class Lab:
+    """A bridge in a switch namespace and one namespace per host, each with an address."""
+
+    def __init__(self, hosts: dict[str, str], prefix_len: int) -> None:
+        self.sfx = secrets.token_hex(3)
+        self.switch = f"{PREFIX}{self.sfx}-sw"
+        self.ns = {h: f"{PREFIX}{self.sfx}-{h}" for h in hosts}
+        self.hosts = hosts
+        self.prefix_len = prefix_len
+        self.created: list[str] = []
+
+    def __enter__(self) -> Lab:
+        try:
+            self._add(self.switch)
+            ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
+            ip("-n", self.switch, "link", "set", "br0", "up")
+            for i, (host, addr) in enumerate(self.hosts.items()):
+                ns = self.ns[host]
+                self._add(ns)
+                port = f"p{i}"
+                ip("-n", self.switch, "link", "add", port, "type", "veth", "peer", "name",
+                   "eth0", "netns", ns)
+                ip("-n", self.switch, "link", "set", port, "master", "br0", "up")
+                ip("-n", ns, "addr", "add", f"{addr}/{self.prefix_len}", "dev", "eth0")
+                ip("-n", ns, "link", "set", "eth0", "up")
+                ip("-n", ns, "link", "set", "lo", "up")
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _add(self, ns: str) -> None:
+        ip("netns", "add", ns)
+        self.created.append(ns)
+
+    def link(self, host: str, state: str) -> None:
+        ip("-n", self.ns[host], "link", "set", "eth0", state)
+
+    def close(self) -> None:
+        for ns in reversed(self.created):
+            ip("netns", "del", ns, check=False)
+        self.created.clear()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def compose_runs(start_at: float, sock_dir: Path, out: Path, clock: Clock
+                 ) -> dict[str, tuple[list[str], dict[str, str], str]]:
+    """service -> (argv, environment, ipv4 address), as etc/compose.yaml runs each drone."""
+    compose = cf.load_compose(cf.COMPOSE.read_text())
+    entry = cf.image_entrypoint()
+    image_env = {k: v for k, v in cf.image_env().items() if k != "PATH"}
+    runs = {}
+    for name, svc in cf.swarmd_services(compose).items():
+        argv = [*entry, *svc["command"]]
+        argv = [str(cf.host_path(a, svc)) if a.startswith("/config/") else a for a in argv]
+        assert argv[0] == "swarmd"
+        argv = [sys.executable, "-m", "swarmd.cli", *argv[1:]]
+        compose_env = {k: cf.interpolate(v, {"SWARMD_START_AT": repr(start_at)})
+                       for k, v in svc.get("environment", {}).items()}
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SWARMD_")}
+        env.update(image_env)
+        env.update(compose_env)
+        env.update({  # the test-side differences (module docstring)
+            "SWARMD_CONTROL_SOCKET": str(sock_dir / f"{name}.sock"),
+            "SWARMD_RECORDING_PATH": str(out / "{drone}-{start}.mcap"),
+            "SWARMD_TICK_TIME_SCALE": repr(TIME_SCALE),
+            "SWARMD_TICK_TIME_ANCHOR": repr(clock.anchor),
+        })
+        runs[name] = (argv, env, svc["networks"]["swarm"]["ipv4_address"])
+    return runs
+
+
+def status(sock: Path) -> dict[str, Any] | None:
+    import asyncio
+
+    try:
+        return asyncio.run(request(sock, {"op": "status"}, timeout=1.0))
+    except SwarmdError:
+        return None
+
+
+def wait(cond: Any, timeout: float, what: str, logs: Any) -> Any:
+    deadline = time.monotonic() + timeout
+    while not (v := cond()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs()}")
+        time.sleep(0.05)
+    return v
+
+
+@pytest.fixture
+def dirs() -> Iterator[tuple[Path, Path]]:
+    """A short folder for control sockets and one for the records and logs."""
+    sock = Path(tempfile.mkdtemp(prefix="swn"))
+    out = Path(tempfile.mkdtemp(prefix="swnout"))
+    yield sock, out
+    shutil.rmtree(sock, ignore_errors=True)
+    shutil.rmtree(out, ignore_errors=True)
+
+
+@pytest.mark.parametrize("transport", [
+    "udp",
+    pytest.param("zenoh", marks=pytest.mark.skip(
+        reason="zenoh:// through a router in its own namespace: transports/zenoh.py was not "
+               "committed on main when this test was written; the compose file's drones use "
+               "udp:// (its router service is an optional profile)")),
+])
+def test_compose_swarm_in_namespaces_survives_a_cut_link(transport: str,
+                                                         dirs: tuple[Path, Path]) -> None:
+    """Three daemons, each in its own network namespace at its compose address, fly the thesis
+    mission started at one instant; when drone3's link goes down at mission time 15 s, drone1
+    and drone2 expire it within expiry plus a tick and finish together, and all exit 0."""
+    sock_dir, out = dirs
+    delete_stale()
+    clock = Clock(TIME_SCALE)
+    start_at = clock.wall() + START_IN_S * TIME_SCALE
+    runs = compose_runs(start_at, sock_dir, out, clock)
+    assert set(runs) == {"drone1", "drone2", "drone3"}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def logs() -> str:
+        return "\n".join(f"--- {d}\n" + "\n".join((out / f"{d}.log").read_text(
+            errors="replace").splitlines()[-12:]) for d in runs if (out / f"{d}.log").exists())
+
+    with Lab({d: addr for d, (_, _, addr) in runs.items()}, 24) as lab:
+        try:
+            for d, (argv, env, _) in runs.items():
+                with (out / f"{d}.log").open("wb") as f:
+                    procs[d] = subprocess.Popen(
+                        ["ip", "netns", "exec", lab.ns[d], *argv], stdout=f,
+                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                        start_new_session=True)
+            socks = {d: sock_dir / f"{d}.sock" for d in runs}
+
+            def all_see_all() -> bool:
+                for d in runs:
+                    if procs[d].poll() is not None:
+                        raise AssertionError(f"{d} exited {procs[d].returncode}\n{logs()}")
+                    st = status(socks[d])
+                    if st is None or st["mode"] != "consensus":
+                        return False
+                    if {n["peer"] for n in st["neighbours"]} != set(runs) - {d}:
+                        return False
+                return True
+
+            wait(all_see_all, START_IN_S + 20, "consensus with every neighbour", logs)
+            wait(lambda: clock.wall() >= start_at + CUT_AT_S, 20, "mission time 15 s", logs)
+            cut_wall = clock.wall()
+            lab.link(VICTIM, "down")
+            # exit_when_done: every daemon exits once its mission is accomplished
+            for d, p in procs.items():
+                deadline = time.monotonic() + 30
+                while p.poll() is None and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert p.returncode == 0, f"{d}: {p.returncode}\n{logs()}"
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for p in procs.values():
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    assert not [ns for ns in namespaces() if ns.startswith(f"{PREFIX}{lab.sfx}")]
+
+    arrivals = {}
+    for d in runs:
+        files = sorted(out.glob(f"{d}-*.mcap"))
+        assert len(files) == 1, files
+        msgs = list(read_messages(files[0]))
+        done = [t / 1e9 for ch, t, m in msgs
+                if ch == "/mode" and m["reason"] == "mission accomplished"]
+        assert len(done) == 1, (d, done)
+        arrivals[d] = done[0] - start_at
+        if d == VICTIM:
+            continue
+        events = [(t / 1e9, m) for ch, t, m in msgs if ch == "/neighbours" and m["peer"] == VICTIM]
+        assert [m["event"] for _, m in events] == ["join", "expire"], (d, events)
+        t_exp = events[1][0]
+        assert 0.0 < t_exp - cut_wall < EXPIRY_S + 0.2 * TIME_SCALE, (d, t_exp - cut_wall)
+        rx = [t / 1e9 for ch, t, m in msgs if ch == "/gamma/rx" and m["sender"] == VICTIM]
+        assert rx and rx[-1] < cut_wall + 0.2 * TIME_SCALE, (d, rx[-1] - cut_wall)
+        other = "drone2" if d == "drone1" else "drone1"
+        # the link that stayed up never lapsed while this drone flew
+        assert not [m for ch, t, m in msgs if ch == "/neighbours" and m["peer"] == other
+                    and m["event"] == "expire" and t / 1e9 < done[0]], d
+    assert abs(arrivals["drone1"] - arrivals["drone2"]) < 0.5, arrivals
+    assert all(35.0 < a < 60.0 for a in arrivals.values()), arrivals
