@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol, Self, runtime_checkable
 
 from swarmd.clock import Clock
+from swarmd.core.safety import Fence
 from swarmd.errors import UnknownPluginError
 from swarmd.registry import resolve
 
@@ -95,6 +96,9 @@ class VehicleContext:
     # record(channel, log_time_ns, payload): write to the daemon's MCAP file (e.g. "/mavlink");
     # a no-op when recording is off. Call it from the event loop's thread only.
     record: Callable[[str, int, Mapping[str, Any]], None] = lambda channel, t_ns, payload: None
+    # the daemon's setpoint bounds; a plugin that makes setpoints of its own (hold, climb)
+    # bounds them with swarmd.core.safety.bound_setpoint too
+    fence: Fence = field(default_factory=Fence)
 
 
 @runtime_checkable

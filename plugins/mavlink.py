@@ -49,6 +49,7 @@ from urllib.parse import parse_qs, urlsplit
 import structlog
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from swarmd.core.safety import bound_setpoint
 from swarmd.core.trajectory import enu_to_ned, enu_to_ned_vel
 from swarmd.errors import UnknownPluginError
 from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
@@ -389,6 +390,14 @@ class MavlinkVehicle:
     def _transmit(self, sp: Setpoint) -> None:
         if self.ap_sysid == 0 or not self._stream_allowed():
             return
+        # the daemon's setpoints come bounded already; the plugin's own (hold, climb) do not
+        pose = self._latest
+        b = bound_setpoint(sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, self.ctx.fence,
+                           None if pose is None else (pose.x, pose.y, pose.z))
+        if b.bounded:
+            sp = Setpoint(b.x, b.y, b.z, sp.yaw, b.vx, b.vy, b.vz, sp.yaw_rate)
+            self.state.extra["bounded_setpoints"] = self.state.extra.get(
+                "bounded_setpoints", 0) + 1
         now = self._now()
         self._send(setpoint_message(self._to_ned(sp), self._boot_ms(), self.ap_sysid,
                                     self.ap_compid))
@@ -753,6 +762,10 @@ class MavlinkVehicle:
     async def _climb(self, flavour: str) -> None:
         target_up = self._start_up()
         assert self._ned is not None
+        sx, sy, sz, _ = self.ctx.start
+        if not self.ctx.fence.contains(sx, sy, sz):
+            raise ProcedureError(f"climb: the trajectory's start ({sx:.2f}, {sy:.2f}, {sz:.2f}) "
+                                 "is outside safety.geofence")
 
         def up() -> float:
             assert self._ned is not None

@@ -554,7 +554,7 @@ class Daemon:
         s = self.traj.start
         vctx = VehicleContext(drone_id=cfg.drone.id, frame=self.mission.frame,
                               start=(s.x, s.y, s.z, s.yaw), clock=self.clock,
-                              record=self._rec_plugin)
+                              record=self._rec_plugin, fence=self.fence)
         vehicle = open_vehicle(cfg.vehicle.url, vctx)
         self._hook_transport(transport)
         sink = structlog_to_recorder(self.recorder) if self.recorder is not None else None

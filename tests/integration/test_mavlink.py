@@ -22,6 +22,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarmd.clock import Clock
+from swarmd.core.safety import Fence
 from swarmd.plugins.base import Setpoint, VehicleContext, open_vehicle
 from swarmd.plugins.mavlink import MavlinkVehicle
 from swarmd.plugins.mavlink_proto import SETPOINT_TYPE_MASK, Codec, command_long, heartbeat
@@ -98,8 +99,10 @@ def autopilot(flavour: str, clock: Clock, listen: str = "udp://127.0.0.1:0",
     return ap
 
 
-def plugin(url: str, clock: Clock, rec: Recorded | None = None) -> MavlinkVehicle:
-    ctx = VehicleContext("d1", "ENU", START_ENU, clock, record=rec or Recorded())
+def plugin(url: str, clock: Clock, rec: Recorded | None = None,
+           fence: Fence | None = None) -> MavlinkVehicle:
+    ctx = VehicleContext("d1", "ENU", START_ENU, clock, record=rec or Recorded(),
+                         fence=fence or Fence())
     v = open_vehicle(url, ctx)
     assert isinstance(v, MavlinkVehicle)
     return v
@@ -418,3 +421,28 @@ def test_demo_flies_each_drone_against_its_own_sim_autopilot(tmp_path: Path) -> 
     assert all(d["arrival_s"] is not None for d in summary["drones"])
     assert summary["arrival_spread_s"] <= 0.2
     assert (out / "drone1.autopilot.log").exists()
+
+
+async def test_a_start_outside_the_geofence_is_never_climbed_to() -> None:
+    """With the trajectory's start above the fence, the procedure fails before any climb."""
+    clock = Clock(SCALE)
+    ap = autopilot("px4", clock)
+    low = Fence(lo=(-10.0, -10.0, 0.0), hi=(10.0, 10.0, 1.0))  # start altitude is 1.5 m
+    v = plugin(udp_url(ap, "offboard=px4&arm=true&takeoff=true"), clock, fence=low)
+    async with running(ap, v):
+        await until(lambda: v.procedure == "failed", 15, "the procedure failed")
+        why = v.ready_reason()
+        assert why is not None and "geofence" in why
+        assert max((-float(ap.model.p[0][2])), 0.0) < 0.5  # it never climbed
+
+
+async def test_the_plugins_own_setpoints_are_bounded_by_the_fence() -> None:
+    """The hold setpoint the plugin streams by itself is clamped into the daemon's fence."""
+    clock = Clock(SCALE)
+    ap = autopilot("px4", clock)
+    tight = Fence(lo=(-10.0, -10.0, 0.5), hi=(10.0, 10.0, 3.0))  # the vehicle sits at z = 0
+    v = plugin(udp_url(ap, "offboard=px4"), clock, fence=tight)
+    async with running(ap, v):
+        await until(lambda: ap.last_target is not None, 15, "a streamed setpoint")
+        t = ap.last_target
+        assert t is not None and -t["z"] >= 0.5 - 1e-6  # NED z: clamped up to the fence floor
