@@ -72,6 +72,47 @@ def udp_multicast_urls(n: int) -> list[str]:
     return [f"udp://127.0.0.1:0?group={group}&iface=127.0.0.1&ttl=0"] * n
 
 
+def free_tcp_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports free on 127.0.0.1 right now (bound at once, then released)."""
+    with contextlib.ExitStack() as stack:
+        socks = [
+            stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_STREAM))
+            for _ in range(n)
+        ]
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+
+
+def zenoh_urls(n: int) -> list[str]:
+    """Peers on loopback: each listens on its own port and connects to the ones before it."""
+    ports = free_tcp_ports(n)
+    urls = []
+    for i, port in enumerate(ports):
+        connect = "".join(f"&connect=tcp/127.0.0.1:{p}" for p in ports[:i])
+        urls.append(f"zenoh://127.0.0.1:{port}?gossip=1{connect}")
+    return urls
+
+
+async def zenoh_settle(transports: Sequence[Transport]) -> None:
+    """Wait until every member sees every other's liveliness token, then until one probe
+    from each member has reached every other (probes read off the queues: they end drained)."""
+    names = [t.drone_id for t in transports]  # type: ignore[attr-defined]
+    async with asyncio.timeout(20):
+        while not all(  # noqa: ASYNC110 -- liveliness has no event to wait on here
+            t.alive_peers >= set(names) - {name}  # type: ignore[attr-defined]
+            for t, name in zip(transports, names, strict=True)
+        ):
+            await asyncio.sleep(0.005)
+        tag = uuid.uuid4().hex.encode()
+        for i, t in enumerate(transports):
+            t.send(b"settle/" + tag + b"/%d" % i)
+        for i, t in enumerate(transports):
+            pending = {b"settle/" + tag + b"/%d" % j for j in range(len(transports)) if j != i}
+            while pending:
+                pending.discard(await t._queue.get())  # type: ignore[attr-defined]
+
+
 @functools.cache
 def loopback_multicast_problem() -> str | None:
     """Why IPv4 multicast on 127.0.0.1 does not work on this machine, or None if it does."""
@@ -106,6 +147,7 @@ TRANSPORTS: dict[str, TransportEntry] = {
     "memory": TransportEntry(urls=memory_urls),
     "udp": TransportEntry(urls=udp_unicast_urls),
     "udp-multicast": TransportEntry(urls=udp_multicast_urls, available=loopback_multicast_problem),
+    "zenoh": TransportEntry(urls=zenoh_urls, requires=("zenoh",), settle=zenoh_settle),
 }
 
 
