@@ -96,6 +96,15 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
         req = {"op": "disturb", "kind": args.kind, "duration": args.duration}
         if args.offset:
             req["offset"] = [float(v) for v in args.offset.split(",")]
+    if args.zenoh:  # over Zenoh queries, to one drone or the whole swarm (transports/zenoh_ctl.py)
+        from swarmd.transports.zenoh_ctl import main as zenoh_ctl
+
+        if not args.mission:
+            print("swarmd ctl: --zenoh needs --mission (the mission id on the wire)",
+                  file=sys.stderr)
+            return EXIT_UNREACHABLE
+        return zenoh_ctl(args.zenoh, args.mission, args.drone, req, expect=args.expect,
+                         timeout=args.timeout, as_json=args.json)
     try:
         reply = run_async(request(args.socket, req, timeout=args.timeout))
     except SwarmdError as exc:
@@ -153,7 +162,17 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                        description="Start/stop trajectory following or consensus, read status. "
                        "Exits with the reply's exit code: 0 SUCCESS, 1 ESCALATION, "
                        "2 ALREADY_DONE, 3 FAILURE; 4 if the daemon cannot be reached.")
-    c.add_argument("--socket", "-s", required=True, help="the daemon's control socket")
+    where = c.add_mutually_exclusive_group(required=True)
+    where.add_argument("--socket", "-s", help="the daemon's control socket")
+    where.add_argument("--zenoh", metavar="ENDPOINTS|URL",
+                       help="over Zenoh: a drone's or router's endpoints (tcp/127.0.0.1:7447,...) "
+                       "or a zenoh:// URL; exits with the worst exit code replied")
+    c.add_argument("--mission", help="with --zenoh: the mission id on the wire")
+    c.add_argument("--drone", default="*",
+                   help="with --zenoh: one drone id, or * (default): every drone of the mission")
+    c.add_argument("--expect", type=int,
+                   help="with --zenoh: exit 4 unless this many drones answer; a start is sent "
+                   "only once that many answer a status query")
     c.add_argument("--json", action="store_true", help="print the raw reply")
     c.add_argument("--timeout", type=float, default=5.0)
     csub = c.add_subparsers(dest="action", required=True)
@@ -183,7 +202,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     m.add_argument("--time-scale", type=float, default=1.0)
     m.add_argument("--rate", type=float, default=20.0)
     m.add_argument("--mission", help="mission file (default: the thesis preset)")
-    m.add_argument("--transport", choices=("udp",), default="udp")
+    m.add_argument("--transport", choices=("udp", "zenoh"), default="udp",
+                   help="udp: unicast to every peer; zenoh: Zenoh peers on loopback TCP")
     m.add_argument("--out", help="output folder (default: runs/demo-<time>)")
     m.add_argument("--quiet", action="store_true", help="no progress lines")
     m.add_argument("--vehicle", choices=("sim", "mavlink"), default="sim",

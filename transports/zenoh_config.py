@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -60,6 +61,7 @@ __all__ = [
     "check_chunk",
     "control_key",
     "gamma_key",
+    "loopback_urls",
     "parse_url",
     "session_config",
 ]
@@ -227,3 +229,25 @@ def session_config(opts: ZenohOptions, zenoh: ModuleType) -> Any:
     if opts.gossip is not None:
         put("scouting/gossip/enabled", opts.gossip)
     return config
+
+
+def loopback_urls(n: int, extra: str = "") -> list[str]:
+    """``zenoh://`` URLs of ``n`` peers on loopback (as ``swarmd demo --transport zenoh`` writes):
+    each listens on a free 127.0.0.1 TCP port and connects to the peers before it; gossip tells
+    the later peers about each other. ``extra`` is appended to each query (``&config=...``)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            socks.append(s)
+            s.bind(("127.0.0.1", 0))
+        ports = [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+    return [
+        f"zenoh://127.0.0.1:{port}?gossip=1"
+        + "".join(f"&connect=tcp/127.0.0.1:{p}" for p in ports[:i])
+        + extra
+        for i, port in enumerate(ports)
+    ]

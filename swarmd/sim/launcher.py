@@ -82,9 +82,16 @@ def write_configs(opts: DemoOptions, mission: Mission, out: Path, sock_dir: Path
     ports = free_udp_ports(len(ids) * (2 if mav else 1))
     paths = []
     autopilots: dict[str, list[str]] = {}
+    zenoh_urls: list[str] = []
+    if opts.transport == "zenoh":  # zenoh: peers on loopback TCP (transports/zenoh_config.py)
+        from swarmd.transports.zenoh_config import loopback_urls
+
+        zenoh_urls = loopback_urls(len(ids))
     for i, did in enumerate(ids):
         peers = "&".join(f"peer=127.0.0.1:{ports[j]}" for j in range(len(ids)) if j != i)
         url = f"udp://127.0.0.1:{ports[i]}" + (f"?{peers}" if peers else "")
+        if zenoh_urls:
+            url = zenoh_urls[i]
         vehicle = "sim://?rate=50" + (_disturb_query(opts.scenario) if i == 0 else "")
         if mav:  # --vehicle mavlink: the drone's own sim-autopilot, started on the ground
             vehicle, autopilots[did] = _mavlink_vehicle(opts, mission, did, ports[len(ids) + i],
