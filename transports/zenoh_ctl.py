@@ -7,9 +7,10 @@ reply (the Unix socket's, plus ``"drone"``). The exit status is the worst exit c
 (0 SUCCESS < 1 ESCALATION < 2 ALREADY_DONE < 3 FAILURE), or 4 when no drone (or fewer than
 ``--expect``) answered.
 
-A swarm-wide start (``start ... --at T`` to several drones) is all or nothing: if some drone
-refuses, the drones that accepted are sent ``stop`` for the same service, which cancels their
-scheduled start, and the command fails.
+With ``--expect N``, a start is sent only once N drones answer a status query (retried for up
+to ``--timeout`` seconds). A swarm-wide start (``start ... --at T`` to several drones) is all or
+nothing: if some drone refuses, the drones that accepted are sent ``stop`` for the same
+service, which cancels their scheduled start, and the command fails.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import json
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
@@ -133,7 +135,12 @@ async def _run(opts: ZenohOptions, mission: str, drone: str, req: dict[str, Any]
                expect: int | None, wait_s: float, as_json: bool) -> int:
     many = drone == "*"
     if many and expect is not None and req["op"] == "start":
-        present = await query_control(opts, mission, {"op": "status"}, drone, wait_s)
+        deadline = time.monotonic() + wait_s
+        while True:  # drones still connecting (Zenoh retries a connect) answer a moment later
+            present = await query_control(opts, mission, {"op": "status"}, drone, wait_s)
+            if len(present) >= expect or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.2)
         if len(present) < expect:
             names = ", ".join(str(r.get("drone")) for r in present) or "none"
             print(f"swarmd ctl: {len(present)} of {expect} drones answered ({names}); "
