@@ -143,11 +143,63 @@ def loopback_multicast_problem() -> str | None:
     return None
 
 
+# -- ros: one loopback rosmaster for the whole test process (rospy has one node per process) ---
+
+
+def ros_problem() -> str | None:
+    """Why ros:// cannot run here (no rospy, no rosmaster), or None."""
+    if importlib.util.find_spec("rospy") is None:
+        return "rospy is not importable (apt-get install python3-rospy; see the README)"
+    import shutil
+
+    if shutil.which("rosmaster") is None:
+        return "rosmaster is not installed (apt-get install python3-rosmaster)"
+    return None
+
+
+def ros_urls(n: int) -> list[str]:
+    from swarmd.transports.ros_node import session_master
+
+    port = session_master().port
+    topic = f"/contract_{uuid.uuid4().hex[:12]}"
+    return [f"ros://127.0.0.1:{port}{topic}?services=0"] * n
+
+
+async def ros_settle(transports: Sequence[Transport]) -> None:
+    """Probe until every member hears every other, then drain up to a last probe from each."""
+    import time
+
+    queues = [t._queue for t in transports]  # type: ignore[attr-defined]
+    n = len(transports)
+
+    async def drain_until(fences: set[bytes], limit_s: float) -> None:
+        deadline = time.monotonic() + limit_s
+        for i, q in enumerate(queues):
+            pending = fences - {b"settle/" + tag + b"/%d" % i}
+            while pending:
+                async with asyncio.timeout(max(0.01, deadline - time.monotonic())):
+                    pending.discard(await q.get())
+
+    tag = uuid.uuid4().hex.encode()
+    async with asyncio.timeout(20):
+        while True:  # one probe per member per round, until a whole round gets through
+            probes = {b"settle/" + tag + b"/%d" % i for i in range(n)}
+            for i, t in enumerate(transports):
+                t.send(b"settle/" + tag + b"/%d" % i)
+            try:
+                await drain_until(probes, 0.5)
+                break
+            except TimeoutError:
+                tag = uuid.uuid4().hex.encode()
+
+
 TRANSPORTS: dict[str, TransportEntry] = {
     "memory": TransportEntry(urls=memory_urls),
     "udp": TransportEntry(urls=udp_unicast_urls),
     "udp-multicast": TransportEntry(urls=udp_multicast_urls, available=loopback_multicast_problem),
     "zenoh": TransportEntry(urls=zenoh_urls, requires=("zenoh",), settle=zenoh_settle),
+    "ros": TransportEntry(urls=ros_urls, requires=("rospy",), available=ros_problem,
+                          settle=ros_settle),
 }
 
 
