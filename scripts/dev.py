@@ -158,11 +158,20 @@ def last_install() -> tuple[frozenset[str], bool]:
     return extras, current
 
 
+def link_ros() -> None:
+    """Let .venv import Debian's ROS 1 (rospy) when it is installed; see transports/ros_env.py."""
+    site = VENV / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
+    debian_rospy = Path("/usr/lib/python3/dist-packages/rospy")
+    if debian_rospy.is_dir() and not (site / "swarmd-ros.pth").exists():
+        run([PY, ROOT / "transports" / "ros_env.py", "install", "--if-available"])
+
+
 def ensure_venv(extras: frozenset[str]) -> None:
     """Make .venv exist, work and hold the package installed with at least ``extras``."""
     with venv_lock():
         if not venv_works():
             create_venv()
+        link_ros()
         have, current = last_install()
         if current and expand_extras(extras) <= expand_extras(have):
             return
