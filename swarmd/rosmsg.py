@@ -30,7 +30,8 @@ response ``bool success``, ``uint8 exit_code`` with SUCCESS=0, ESCALATION=1, ALR
 FAILURE=3.
 
 Also the few standard and mavros types swarmd uses (definitions as in their packages):
-std_msgs/Header, geometry_msgs/{Point, Quaternion, Pose, PoseStamped, Vector3},
+std_msgs/Header, geometry_msgs/{Point, Quaternion, Pose, PoseStamped, Vector3, Twist,
+TwistStamped},
 mavros_msgs/{PositionTarget, State}, mavros_msgs/{CommandBool, SetMode} (services).
 
 This module imports only genpy and genmsg (never swarmd), so :func:`write_python_package` can
@@ -58,6 +59,8 @@ MSGS: dict[str, str] = {
     "geometry_msgs/Quaternion": "float64 x\nfloat64 y\nfloat64 z\nfloat64 w\n",
     "geometry_msgs/Pose": "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n",
     "geometry_msgs/PoseStamped": "std_msgs/Header header\ngeometry_msgs/Pose pose\n",
+    "geometry_msgs/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+    "geometry_msgs/TwistStamped": "std_msgs/Header header\ngeometry_msgs/Twist twist\n",
     "swarmd_msgs/ConsensusGamma": "Header header\nstring owner\nfloat64 gamma\n",
     "swarmd_msgs/SwarmdGamma": (
         "Header header\nstring owner\nstring mission\nuint64 epoch\nuint64 seq\n"
@@ -105,6 +108,7 @@ KNOWN_MD5: dict[str, str] = {
     "swarmd_msgs/ConsensusGamma": "784fcd3ba0928e6ec15ab9e6dc6f431d",  # thesis figure 3.3
     "mavros_msgs/PositionTarget": "dedb0081aaf8cb20209737746bb49117",  # mavros's own
     "geometry_msgs/PoseStamped": "d3812c3cbc69362b77dc0b19b345f8f5",
+    "geometry_msgs/TwistStamped": "98d34b0043a2093cf9d9345ab6eef12e",
     "std_msgs/Header": "2176decaecbce78abc3b96ef049fabed",
 }
 """MD5s the tests check the built types against."""
