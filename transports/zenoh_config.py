@@ -27,7 +27,7 @@ by UDP multicast. Without ``listen`` a peer listens on ``tcp/127.0.0.1:0`` (loop
 the system's choice) and a client listens nowhere; multicast scouting is off unless asked for.
 With ``config=FILE`` the file is the base: the URL's explicit keys override it, and swarmd's
 defaults fill in only what the file leaves at Zenoh's defaults (mode, listen endpoints,
-multicast scouting).
+multicast scouting, and a deeper send queue: ``TX_QUEUE_BATCHES``).
 
 Key space (``<prefix>`` is ``swarmd`` by default, ``<mission>`` the mission id on the wire)::
 
@@ -68,6 +68,11 @@ __all__ = [
 
 DEFAULT_PREFIX = "swarmd"
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+# Frames are sent express (one batch each) with congestion control DROP, so send() never
+# blocks; Zenoh's default of 2 queued batches per priority then drops a burst whenever its
+# sending thread is starved for a millisecond (seen on two loaded cores). 16 is 1 MiB a link.
+TX_QUEUE_KEY = "transport/link/tx/queue/size/data"
+TX_QUEUE_BATCHES = 16
 QUERY_KEYS = frozenset(
     {"mode", "listen", "connect", "multicast", "gossip", "config", "prefix", "control"}
 )
@@ -228,6 +233,8 @@ def session_config(opts: ZenohOptions, zenoh: ModuleType) -> Any:
         put("scouting/multicast/interface", "lo")  # loopback unless the config file says
     if opts.gossip is not None:
         put("scouting/gossip/enabled", opts.gossip)
+    if untouched(TX_QUEUE_KEY):  # room for a burst of express frames on a starved CPU
+        put(TX_QUEUE_KEY, TX_QUEUE_BATCHES)
     return config
 
 
