@@ -185,7 +185,12 @@ class Daemon:
             listen(self._peer_liveliness)
         ctl = getattr(transport, "set_control_handler", None)
         if callable(ctl):
-            ctl(self.handle)
+            scheme = self.cfg.transport.url.partition("://")[0]
+
+            async def remote(req: dict[str, Any]) -> dict[str, Any]:
+                return await self.handle(req, source=scheme)
+
+            ctl(remote)
 
     def _peer_liveliness(self, peer: str, alive: bool) -> None:
         now = self.clock.monotonic()
@@ -261,8 +266,8 @@ class Daemon:
         self._set_mode(reply.mode, f"{'start' if start else 'stop'} {service.value} ({source})")
         return reply
 
-    async def handle(self, req: dict[str, Any]) -> dict[str, Any]:
-        """The control handler: start/stop/status/disturb."""
+    async def handle(self, req: dict[str, Any], source: str = "socket") -> dict[str, Any]:
+        """The control handler: start/stop/status/disturb; ``source`` says who asked."""
         op = req["op"]
         if op == "status":
             return self.status()
@@ -272,7 +277,7 @@ class Daemon:
             out: dict[str, Any] = self.vehicle.control(req)
             out.setdefault("exit_code", int(ExitCode.SUCCESS if out.get("success")
                                             else ExitCode.FAILURE))
-            self._rec_control("disturb", str(req.get("kind")), None, out, "socket")
+            self._rec_control("disturb", str(req.get("kind")), None, out, source)
             return out
         service = Service(req["service"])
         start = op == "start"
@@ -286,11 +291,11 @@ class Daemon:
                 out = {"success": True, "exit_code": int(ExitCode.SUCCESS),
                        "reason": f"{service.value} scheduled at {at:.3f}", "mode": self.mode.label}
         else:
-            rep = self.apply(service, start, "socket")
+            rep = self.apply(service, start, source)
             out = {"success": rep.success, "exit_code": int(rep.exit_code), "reason": rep.reason,
                    "mode": rep.mode.label}
         log.info("control_request", op=op, service=service.value, at=at, **out)
-        self._rec_control(op, service.value, at, out, "socket")
+        self._rec_control(op, service.value, at, out, source)
         return out
 
     def status(self) -> dict[str, Any]:
