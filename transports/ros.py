@@ -144,6 +144,7 @@ class RosTransport(QueuedTransport):
         self._handler: ControlHandler | None = None
         self._rich_seen: dict[str, float] = {}  # owner -> monotonic time of its last SwarmdGamma
         self._thesis_seq: dict[str, int] = {}
+        self._pub_seq: dict[str, tuple[int, float]] = {}  # publisher -> (header seq, when)
         self._lock = threading.Lock()
         self.superseded = 0  # thesis messages ignored because the owner sends SwarmdGamma
         self.thesis_rx = 0
@@ -277,6 +278,15 @@ class RosTransport(QueuedTransport):
     def _on_rich(self, msg: Any) -> None:
         if msg.owner == self.context.drone_id:
             return
+        # rospy can open two connections to one publisher in a reconnect race; each message
+        # then arrives twice, with the same publisher and header seq: keep the first.
+        caller = msg._connection_header.get("callerid", "") if msg._connection_header else ""
+        seq, now = msg.header.seq, time.monotonic()
+        with self._lock:
+            last = self._pub_seq.get(caller)
+            if last is not None and seq <= last[0] and now - last[1] < 1.0:
+                return
+            self._pub_seq[caller] = (seq, now)
         frame = bytes(msg.frame)
         loop = self._loop
         if loop is None or self._state != "open":

@@ -171,8 +171,8 @@ def test_mavros_plugin_enters_offboard_arms_and_flies_the_trajectory(
     s.wait_until(lambda: fake.armed and fake.mode == "OFFBOARD", 30, "OFFBOARD and armed",
                  s.logs)
     assert fake.modes[0] == "OFFBOARD" and fake.arm_calls == [True]
-    s.wait_status("drone1", lambda st: st["vehicle"].get("mode") == "OFFBOARD", 10,
-                  "the daemon sees OFFBOARD")
+    s.wait_status("drone1", lambda st: st["vehicle"].get("mode") == "OFFBOARD"
+                  and st["vehicle"].get("armed") is True, 10, "the daemon sees OFFBOARD, armed")
     r = s["drone1"].call({"op": "start", "service": "trajectory"})
     assert r["exit_code"] == 0, r
     s.wait_status("drone1", lambda st: st["gamma"] > 6.0, 30, "gamma past 6 s")
