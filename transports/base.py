@@ -73,6 +73,7 @@ BUILTIN_TRANSPORTS: Mapping[str, str] = MappingProxyType(
         "memory": "swarmd.transports.memory:MemoryTransport",
         "zenoh": "swarmd.transports.zenoh:ZenohTransport",
         "ros": "swarmd.transports.ros:RosTransport",
+        "ros2": "swarmd.transports.ros2:Ros2Transport",
     }
 )
 """Built-in schemes and their ``"module:Class"``; each module is imported only when chosen."""
