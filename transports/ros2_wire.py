@@ -198,7 +198,7 @@ def type_description(
 ) -> dict[str, Any]:
     """The full type description of ``type_name`` (``pkg/msg/Name``) from its .msg ``text`` and
     the texts of the types it refers to, as rosidl writes it (defaults included)."""
-    top = {"type_name": type_name, "fields": _fields(type_name, text)}
+    top: dict[str, Any] = {"type_name": type_name, "fields": _fields(type_name, text)}
     seen: dict[str, dict[str, Any]] = {}
     todo = [f["type"]["nested_type_name"] for f in top["fields"]]
     while todo:
