@@ -98,6 +98,10 @@ def node_name_for(drone_id: str) -> str:
     return "swarmd_" + re.sub(r"[^A-Za-z0-9_]", "_", drone_id)
 
 
+def _peer_name(node: str) -> str:
+    return node[len("swarmd_"):] if node.startswith("swarmd_") else node
+
+
 def parse_url(url: str) -> Ros2Options:
     """The options of a ``ros2://`` URL; ConfigError naming the key that is wrong. No I/O."""
     parts, query = split_url(url, "ros2", _KEYS)
@@ -167,8 +171,9 @@ class Ros2Transport(QueuedTransport):
 
     @property
     def alive_peers(self) -> frozenset[str]:
-        """The node names of the other publishers on our topic seen alive now."""
-        return frozenset(self._alive.values())
+        """The other publishers on our topic seen alive now, as the peer listener names them
+        (the node name without its ``swarmd_`` prefix)."""
+        return frozenset(_peer_name(n) for n in self._alive.values())
 
     @property
     def tokens(self) -> dict[str, str]:
@@ -335,7 +340,7 @@ class Ros2Transport(QueuedTransport):
             return
         listener = self._peer_listener
         if listener is not None:
-            peer = node[len("swarmd_"):] if node.startswith("swarmd_") else node
+            peer = _peer_name(node)
             try:
                 listener(peer, alive)
             except Exception as exc:  # the daemon's bug must not kill the transport

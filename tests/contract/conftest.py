@@ -113,6 +113,13 @@ async def zenoh_settle(transports: Sequence[Transport]) -> None:
                 pending.discard(await t._queue.get())  # type: ignore[attr-defined]
 
 
+def ros2_urls(n: int) -> list[str]:
+    """zenoh_urls as ros2:// peers, on a topic of their own (the settle is zenoh's)."""
+    topic = f"/contract_{uuid.uuid4().hex[:12]}"
+    return [u.replace("zenoh://", "ros2://", 1).replace("?", topic + "?", 1)
+            for u in zenoh_urls(n)]
+
+
 @functools.cache
 def loopback_multicast_problem() -> str | None:
     """Why IPv4 multicast on 127.0.0.1 does not work on this machine, or None if it does."""
@@ -198,6 +205,7 @@ TRANSPORTS: dict[str, TransportEntry] = {
     "udp": TransportEntry(urls=udp_unicast_urls),
     "udp-multicast": TransportEntry(urls=udp_multicast_urls, available=loopback_multicast_problem),
     "zenoh": TransportEntry(urls=zenoh_urls, requires=("zenoh",), settle=zenoh_settle),
+    "ros2": TransportEntry(urls=ros2_urls, requires=("zenoh",), settle=zenoh_settle),
     "ros": TransportEntry(urls=ros_urls, requires=("rospy",), available=ros_problem,
                           settle=ros_settle),
 }
