@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -130,14 +131,51 @@ class Lab:
         self.close()
 
 
-def compose_runs(start_at: float, sock_dir: Path, out: Path, clock: Clock
-                 ) -> dict[str, tuple[list[str], dict[str, str], str]]:
-    """service -> (argv, environment, ipv4 address), as etc/compose.yaml runs each drone."""
+ROUTER = r"""
+import signal, sys, zenoh
+session = zenoh.open(zenoh.Config.from_file(sys.argv[1]))
+print("ready", flush=True)
+signal.pause()  # until the test's SIGTERM
+"""
+PROFILES = {"udp": None, "zenoh": "zenoh", "mavlink": "mavlink"}
+
+
+@dataclass
+class Run:
+    """One compose service as the test runs it."""
+
+    argv: list[str]
+    env: dict[str, str]
+    host: str  # the service whose namespace it runs in (its own, or its network_mode's)
+    cwd: Path | None
+    drone: str | None  # the drone a `swarmd run` service flies
+
+
+def compose_runs(profile: str | None, start_at: float, sock_dir: Path, out: Path, clock: Clock
+                 ) -> tuple[dict[str, Run], dict[str, str]]:
+    """service -> Run for every service of one set of etc/compose.yaml (the plain drones, or a
+    profile's services), and host service -> ipv4 address, as the compose file runs them."""
     compose = cf.load_compose(cf.COMPOSE.read_text())
     entry = cf.image_entrypoint()
     image_env = {k: v for k, v in cf.image_env().items() if k != "PATH"}
-    runs = {}
-    for name, svc in cf.swarmd_services(compose).items():
+    runs: dict[str, Run] = {}
+    addrs: dict[str, str] = {}
+    for name, svc in cf.profile_services(compose, profile).items():
+        if "network_mode" in svc:
+            host = svc["network_mode"].removeprefix("service:")
+        else:
+            host = name
+            addrs[name] = cf.address(svc)
+        cwd = cf.working_dir(svc)
+        if svc.get("image") != cf.SWARMD_IMAGE:
+            # the Zenoh router: `zenohd -c FILE` in the eclipse/zenoh image; here a Python
+            # session in router mode on the same FILE (no zenohd installed)
+            assert svc["image"].startswith("eclipse/zenoh:"), (name, svc["image"])
+            assert svc["command"][:1] == ["-c"] and len(svc["command"]) == 2, svc["command"]
+            runs[name] = Run([sys.executable, "-c", ROUTER,
+                              str(cf.host_path(svc["command"][1], svc))],
+                             dict(os.environ), host, cwd, None)
+            continue
         argv = [*entry, *svc["command"]]
         argv = [str(cf.host_path(a, svc)) if a.startswith("/config/") else a for a in argv]
         assert argv[0] == "swarmd"
@@ -147,14 +185,19 @@ def compose_runs(start_at: float, sock_dir: Path, out: Path, clock: Clock
         env = {k: v for k, v in os.environ.items() if not k.startswith("SWARMD_")}
         env.update(image_env)
         env.update(compose_env)
+        if argv[3] == "sim-autopilot":  # the autopilot's clock, as the daemons' (below)
+            argv += ["--time-scale", repr(TIME_SCALE), "--time-anchor", repr(clock.anchor)]
+            runs[name] = Run(argv, env, host, cwd, None)
+            continue
+        assert argv[3] == "run", argv
         env.update({  # the test-side differences (module docstring)
             "SWARMD_CONTROL_SOCKET": str(sock_dir / f"{name}.sock"),
             "SWARMD_RECORDING_PATH": str(out / "{drone}-{start}.mcap"),
             "SWARMD_TICK_TIME_SCALE": repr(TIME_SCALE),
             "SWARMD_TICK_TIME_ANCHOR": repr(clock.anchor),
         })
-        runs[name] = (argv, env, svc["networks"]["swarm"]["ipv4_address"])
-    return runs
+        runs[name] = Run(argv, env, host, cwd, cf.drone_id(name, svc))
+    return runs, addrs
 
 
 def status(sock: Path) -> dict[str, Any] | None:
@@ -185,61 +228,84 @@ def dirs() -> Iterator[tuple[Path, Path]]:
     shutil.rmtree(out, ignore_errors=True)
 
 
-@pytest.mark.parametrize("transport", [
-    "udp",
-    pytest.param("zenoh", marks=pytest.mark.skip(
-        reason="zenoh:// through a router in its own namespace: transports/zenoh.py was not "
-               "committed on main when this test was written; the compose file's drones use "
-               "udp:// (its router service is an optional profile)")),
-])
+def wait_ready(log: Path, proc: subprocess.Popen[bytes], timeout: float) -> None:
+    """Until a child process printed "ready" (the router) or exited (AssertionError)."""
+    deadline = time.monotonic() + timeout
+    while b"ready" not in log.read_bytes():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"{log.stem} not ready: {log.read_text(errors='replace')}")
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("transport", list(PROFILES))
 def test_compose_swarm_in_namespaces_survives_a_cut_link(transport: str,
                                                          dirs: tuple[Path, Path]) -> None:
-    """Three daemons, each in its own network namespace at its compose address, fly the thesis
-    mission started at one instant; when drone3's link goes down at mission time 15 s, drone1
-    and drone2 expire it within expiry plus a tick and finish together, and all exit 0."""
+    """Three daemons of one compose set (udp://; zenoh:// through a router in its own namespace;
+    udp:// flying sim-autopilots over MAVLink), each in its own network namespace at its compose
+    address, fly the thesis mission started at one instant; when drone3's link goes down at
+    mission time 15 s, drone1 and drone2 expire it within expiry plus a tick (over Zenoh its
+    liveliness token also vanishes within the lease) and finish together, and all exit 0."""
     sock_dir, out = dirs
     delete_stale()
     clock = Clock(TIME_SCALE)
     start_at = clock.wall() + START_IN_S * TIME_SCALE
-    runs = compose_runs(start_at, sock_dir, out, clock)
-    assert set(runs) == {"drone1", "drone2", "drone3"}
+    runs, addrs = compose_runs(PROFILES[transport], start_at, sock_dir, out, clock)
+    drones = {name: r.drone for name, r in runs.items() if r.drone is not None}
+    assert sorted(drones.values()) == ["drone1", "drone2", "drone3"]
+    (victim,) = [name for name, d in drones.items() if d == VICTIM]
+    others = {name: r for name, r in runs.items() if r.drone is None}
+    assert {"udp": set(), "zenoh": {"router"},
+            "mavlink": {"autopilot1", "autopilot2", "autopilot3"}}[transport] == set(others)
     procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def logs() -> str:
         return "\n".join(f"--- {d}\n" + "\n".join((out / f"{d}.log").read_text(
             errors="replace").splitlines()[-12:]) for d in runs if (out / f"{d}.log").exists())
 
-    with Lab({d: addr for d, (_, _, addr) in runs.items()}, 24) as lab:
+    def start(name: str) -> None:
+        r = runs[name]
+        with (out / f"{name}.log").open("wb") as f:
+            procs[name] = subprocess.Popen(
+                ["ip", "netns", "exec", lab.ns[r.host], *r.argv], stdout=f,
+                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=r.env, cwd=r.cwd,
+                start_new_session=True)
+
+    with Lab(addrs, 24) as lab:
         try:
-            for d, (argv, env, _) in runs.items():
-                with (out / f"{d}.log").open("wb") as f:
-                    procs[d] = subprocess.Popen(
-                        ["ip", "netns", "exec", lab.ns[d], *argv], stdout=f,
-                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                        start_new_session=True)
-            socks = {d: sock_dir / f"{d}.sock" for d in runs}
+            if "router" in runs:  # the drones' depends_on
+                start("router")
+                wait_ready(out / "router.log", procs["router"], 10)
+            for name in drones:
+                start(name)
+            for name in others.keys() - {"router"}:  # autopilots, in their drone's namespace
+                start(name)
+            socks = {name: sock_dir / f"{name}.sock" for name in drones}
 
             def all_see_all() -> bool:
-                for d in runs:
-                    if procs[d].poll() is not None:
-                        raise AssertionError(f"{d} exited {procs[d].returncode}\n{logs()}")
-                    st = status(socks[d])
+                for name, p in procs.items():
+                    if p.poll() is not None:
+                        raise AssertionError(f"{name} exited {p.returncode}\n{logs()}")
+                for name, d in drones.items():
+                    st = status(socks[name])
                     if st is None or st["mode"] != "consensus":
                         return False
-                    if {n["peer"] for n in st["neighbours"]} != set(runs) - {d}:
+                    if {n["peer"] for n in st["neighbours"]} != set(drones.values()) - {d}:
                         return False
                 return True
 
             wait(all_see_all, START_IN_S + 20, "consensus with every neighbour", logs)
             wait(lambda: clock.wall() >= start_at + CUT_AT_S, 20, "mission time 15 s", logs)
             cut_wall = clock.wall()
-            lab.link(VICTIM, "down")
+            lab.link(victim, "down")
             # exit_when_done: every daemon exits once its mission is accomplished
-            for d, p in procs.items():
+            for name in drones:
+                p = procs[name]
                 deadline = time.monotonic() + 30
                 while p.poll() is None and time.monotonic() < deadline:
                     time.sleep(0.05)
-                assert p.returncode == 0, f"{d}: {p.returncode}\n{logs()}"
+                assert p.returncode == 0, f"{name}: {p.returncode}\n{logs()}"
+            for name in others:  # the router and the autopilots ran to the end
+                assert procs[name].poll() is None, f"{name} exited\n{logs()}"
         finally:
             for p in procs.values():
                 if p.poll() is None:
@@ -252,8 +318,13 @@ def test_compose_swarm_in_namespaces_survives_a_cut_link(transport: str,
                     p.wait()
     assert not [ns for ns in namespaces() if ns.startswith(f"{PREFIX}{lab.sfx}")]
 
+    lease_s = None
+    if transport == "zenoh":
+        compose = cf.load_compose(cf.COMPOSE.read_text())
+        rcfg = cf.router_config(compose["services"]["router"])
+        lease_s = rcfg["transport"]["link"]["tx"]["lease"] / 1000.0
     arrivals = {}
-    for d in runs:
+    for d in drones.values():
         files = sorted(out.glob(f"{d}-*.mcap"))
         assert len(files) == 1, files
         msgs = list(read_messages(files[0]))
@@ -264,14 +335,23 @@ def test_compose_swarm_in_namespaces_survives_a_cut_link(transport: str,
         if d == VICTIM:
             continue
         events = [(t / 1e9, m) for ch, t, m in msgs if ch == "/neighbours" and m["peer"] == VICTIM]
-        assert [m["event"] for _, m in events] == ["join", "expire"], (d, events)
-        t_exp = events[1][0]
+        table = [(t, m) for t, m in events if m["event"] in ("join", "expire")]
+        assert [m["event"] for _, m in table] == ["join", "expire"], (d, events)
+        t_exp = table[1][0]
         assert 0.0 < t_exp - cut_wall < EXPIRY_S + 0.2 * TIME_SCALE, (d, t_exp - cut_wall)
+        alive = [(t, m["event"]) for t, m in events if m["event"] in ("alive", "gone")]
+        if lease_s is None:
+            assert not alive, (d, alive)
+        else:  # the victim's liveliness token: there before the cut, gone within the lease
+            assert [e for _, e in alive] == ["alive", "gone"], (d, alive)
+            assert alive[0][0] < cut_wall, (d, alive)
+            assert 0.0 < alive[1][0] - cut_wall < (lease_s + 0.5) * TIME_SCALE, \
+                (d, alive[1][0] - cut_wall)
         rx = [t / 1e9 for ch, t, m in msgs if ch == "/gamma/rx" and m["sender"] == VICTIM]
         assert rx and rx[-1] < cut_wall + 0.2 * TIME_SCALE, (d, rx[-1] - cut_wall)
         other = "drone2" if d == "drone1" else "drone1"
         # the link that stayed up never lapsed while this drone flew
         assert not [m for ch, t, m in msgs if ch == "/neighbours" and m["peer"] == other
-                    and m["event"] == "expire" and t / 1e9 < done[0]], d
+                    and m["event"] in ("expire", "gone") and t / 1e9 < done[0]], d
     assert abs(arrivals["drone1"] - arrivals["drone2"]) < 0.5, arrivals
     assert all(35.0 < a < 60.0 for a in arrivals.values()), arrivals

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import os
 import re
 import shlex
 from pathlib import Path
@@ -178,6 +179,58 @@ def swarmd_services(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
             if svc.get("image") == SWARMD_IMAGE}
 
 
+def profile(svc: dict[str, Any]) -> str | None:
+    """The service's profile (each has at most one here); None: started by a plain ``up``."""
+    profiles = svc.get("profiles") or [None]
+    assert len(profiles) == 1, profiles
+    return profiles[0]
+
+
+def profile_services(compose: dict[str, Any], prof: str | None) -> dict[str, dict[str, Any]]:
+    """Every service of one set: the plain drones (None), or those of profile ``prof``."""
+    return {n: s for n, s in compose["services"].items() if profile(s) == prof}
+
+
+def drone_services(compose: dict[str, Any], prof: str | None) -> dict[str, dict[str, Any]]:
+    """The ``swarmd run`` services of one set."""
+    return {n: s for n, s in swarmd_services(compose).items()
+            if profile(s) == prof and s["command"][0] == "run"}
+
+
+def drone_id(name: str, svc: dict[str, Any]) -> str:
+    """The drone a service flies: its name without the ``-<profile>`` suffix."""
+    prof = profile(svc)
+    return name.removesuffix(f"-{prof}") if prof else name
+
+
+def address(svc: dict[str, Any]) -> str:
+    addr: str = svc["networks"]["swarm"]["ipv4_address"]
+    return addr
+
+
+def service_config(svc: dict[str, Any]) -> Path:
+    argv = svc["command"]
+    return host_path(argv[argv.index("--config") + 1], svc)
+
+
+def working_dir(svc: dict[str, Any]) -> Path | None:
+    """The host folder behind the service's ``working_dir`` (None: the image's WORKDIR)."""
+    wd = svc.get("working_dir")
+    return None if wd is None else host_path(wd, svc)
+
+
+def load_service_config(svc: dict[str, Any], env: dict[str, str] | None = None) -> Any:
+    """The service's config, loaded from its working directory (relative paths in URLs)."""
+    cwd = working_dir(svc)
+    old = Path.cwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        return load_config(service_config(svc), env={} if env is None else env)
+    finally:
+        os.chdir(old)
+
+
 def host_path(container_path: str, svc: dict[str, Any]) -> Path:
     """The host file behind a path inside a service's container, through its bind mounts."""
     best: tuple[str, str] | None = None
@@ -258,42 +311,115 @@ def test_dockerfile_copies_only_what_exists_and_is_not_ignored() -> None:
 
 
 def test_compose_commands_are_swarmd_commands() -> None:
-    """Every swarmd service of compose.yaml runs a command the swarmd CLI accepts, on a config
-    that exists through its bind mounts and loads, and its environment names real config keys."""
+    """Every swarmd service of compose.yaml runs a command the swarmd CLI accepts: the drones
+    on a config that exists through its bind mounts, loads and flies the drone the service is
+    named after, the autopilots a px4 `sim-autopilot` inside a MAVLink drone's network."""
     compose = load_compose(COMPOSE.read_text())
     services = swarmd_services(compose)
-    assert len(services) >= 3
     assert image_entrypoint() == ["swarmd"]
+    for prof in (None, "zenoh", "mavlink"):
+        assert {drone_id(n, s) for n, s in drone_services(compose, prof).items()} == \
+            {"drone1", "drone2", "drone3"}, prof
     env = {"SWARMD_START_AT": "1700000000"}
+    autopilots = 0
     for name, svc in services.items():
         argv = svc["command"]
         assert_swarmd_command(argv, f"service {name}")
-        cfg = host_path(argv[argv.index("--config") + 1], svc)
+        if argv[0] == "sim-autopilot":
+            autopilots += 1
+            assert profile(svc) == "mavlink" and argv[argv.index("--flavour") + 1] == "px4"
+            assert argv[argv.index("--listen") + 1].startswith("udp://127.0.0.1:"), name
+            owner = svc["network_mode"].removeprefix("service:")
+            assert drone_services(compose, "mavlink").get(owner), (name, owner)
+            continue
+        assert argv[0] == "run", name
+        cfg = service_config(svc)
         assert cfg.is_file(), cfg
         environment = {k: interpolate(v, env) for k, v in svc.get("environment", {}).items()}
-        loaded = load_config(cfg, env={**image_env(), **environment})
-        assert loaded.drone.id == name
+        loaded = load_service_config(svc, env={**image_env(), **environment})
+        assert loaded.drone.id == drone_id(name, svc)
         assert loaded.control.autostart_at == 1700000000.0
         assert loaded.safety.exit_when_done and loaded.control.autostart == "consensus"
         assert host_path(loaded.recording.path.split("{")[0] + "x", svc).parent == \
             (ROOT / "runs" / "compose").resolve()
+    assert autopilots == 3
+
+
+def _query(url: str, key: str) -> list[str]:
+    return re.findall(rf"[?&]{key}=([^&]+)", url)
 
 
 def test_compose_addresses_are_consistent() -> None:
-    """Each drone binds the fixed address compose gives its service, inside the network's
-    subnet, and sends to every other drone's address."""
+    """Every service has its own address inside the subnet; the udp:// drones bind theirs and
+    send to every drone of their set, the zenoh:// drones connect to their set's router where
+    its config listens, and each MAVLink drone talks to the autopilot in its network."""
     compose = load_compose(COMPOSE.read_text())
     net = compose["networks"]["swarm"]["ipam"]["config"][0]["subnet"]
     subnet = ipaddress.ip_network(net)
-    addrs = {name: svc["networks"]["swarm"]["ipv4_address"]
-             for name, svc in compose["services"].items()}
+    addrs = {name: address(svc) for name, svc in compose["services"].items()
+             if "network_mode" not in svc}
     assert len(set(addrs.values())) == len(addrs)
     assert all(ipaddress.ip_address(a) in subnet for a in addrs.values())
-    for name, svc in swarmd_services(compose).items():
-        argv = svc["command"]
-        url = load_config(host_path(argv[argv.index("--config") + 1], svc), env={}).transport.url
-        bind = url.split("://", 1)[1].split("?", 1)[0]
-        assert bind == f"{addrs[name]}:47000", (name, url)
-        peers = set(re.findall(r"peer=([\d.]+):47000", url))
-        others = {a for n, a in addrs.items() if n in swarmd_services(compose) and n != name}
-        assert others <= peers, (name, peers)
+    for prof in (None, "mavlink"):
+        drones = drone_services(compose, prof)
+        for name, svc in drones.items():
+            cfg = load_service_config(svc)
+            url = cfg.transport.url
+            bind = url.split("://", 1)[1].split("?", 1)[0]
+            assert url.startswith("udp://") and bind == f"{addrs[name]}:47000", (name, url)
+            peers = set(re.findall(r"peer=([\d.]+):47000", url))
+            assert {addrs[n] for n in drones} - {addrs[name]} <= peers, (name, peers)
+            if prof == "mavlink":
+                (ap,) = [a for a in compose["services"].values()
+                         if a.get("network_mode") == f"service:{name}"]
+                listen = ap["command"][ap["command"].index("--listen") + 1]
+                vehicle = cfg.vehicle.url
+                assert vehicle.startswith("mavlink+udp://127.0.0.1:"), vehicle
+                assert _query(vehicle, "peer") == [listen.removeprefix("udp://")], (name, vehicle)
+    router = compose["services"]["router"]
+    assert profile(router) == "zenoh"
+    rcfg = router_config(router)
+    assert rcfg["mode"] == "router"
+    (endpoint,) = rcfg["listen"]["endpoints"]
+    port = endpoint.rpartition(":")[2]
+    for name, svc in drone_services(compose, "zenoh").items():
+        url = load_service_config(svc).transport.url
+        assert url.startswith("zenoh://?") and _query(url, "mode") == ["client"], url
+        assert _query(url, "connect") == [f"tcp/{addrs['router']}:{port}"], (name, url)
+        assert "router" in svc["depends_on"]
+
+
+def router_config(router: dict[str, Any]) -> dict[str, Any]:
+    """The router service's ``-c`` config file, read as JSON5 by Zenoh itself."""
+    zenoh = pytest.importorskip("zenoh")
+    argv = router["command"]
+    path = host_path(argv[argv.index("-c") + 1], router)
+    conf = zenoh.Config.from_file(str(path))
+    return {k: json.loads(conf.get_json(k)) for k in ("mode", "listen", "scouting", "transport")}
+
+
+def test_compose_zenoh_sessions_share_a_short_lease() -> None:
+    """The router's config and the drones' Zenoh config load in Zenoh, the router scouts by no
+    multicast, and both announce the same short lease (a cut drone dropped within a second)."""
+    zenoh = pytest.importorskip("zenoh")
+    from swarmd.transports.zenoh_config import parse_url, session_config
+
+    compose = load_compose(COMPOSE.read_text())
+    rcfg = router_config(compose["services"]["router"])
+    assert rcfg["scouting"]["multicast"]["enabled"] is False
+    lease = rcfg["transport"]["link"]["tx"]["lease"]
+    assert lease <= 1000
+    for name, svc in drone_services(compose, "zenoh").items():
+        url = load_service_config(svc).transport.url
+        opts = parse_url(url)
+        assert opts.config is not None
+        cwd = working_dir(svc)
+        assert cwd is not None and (cwd / opts.config).is_file(), (name, opts.config)
+        old = Path.cwd()
+        try:
+            os.chdir(cwd)
+            conf = session_config(opts, zenoh)
+        finally:
+            os.chdir(old)
+        assert json.loads(conf.get_json("transport/link/tx/lease")) == lease, name
+        assert json.loads(conf.get_json("mode")) == "client", name
