@@ -1,18 +1,24 @@
-"""Multi-host: one network namespace per drone, running exactly what etc/compose.yaml runs.
+"""Multi-host: one network namespace per service, running exactly what etc/compose.yaml runs.
 
 The test builds the compose network by hand: a "switch" namespace holding a bridge, and one
-namespace per drone service joined to it by a veth pair, with the service's fixed
-``ipv4_address`` (10.213.7.0/24) on its ``eth0``. Nothing is added to the root namespace: the
-addresses exist only inside these namespaces, and deleting the namespaces removes every link.
-All names start with ``swt-`` and a random suffix; stale ones from an earlier run are deleted
-first, and everything is deleted in ``finally``.
+namespace per service of one set of the compose file (the plain udp:// drones, or the services
+of profile ``zenoh`` or ``mavlink``) joined to it by a veth pair, with the service's fixed
+``ipv4_address`` (10.213.7.0/24) on its ``eth0``. A service with ``network_mode:
+service:X`` (the sim-autopilots) runs in X's namespace. Nothing is added to the root namespace:
+the addresses exist only inside these namespaces, and deleting the namespaces removes every
+link. All names start with ``swt-`` and a random suffix; stale ones from an earlier run are
+deleted first, and everything is deleted in ``finally``.
 
-Each daemon is started as the compose file starts it: the image's ENTRYPOINT plus the service's
-``command``, container paths mapped to the repository through the service's bind mounts, the
-image's ENV plus the service's ``environment`` (``${SWARMD_START_AT}`` given the swarm-wide
-start). The only test-side differences: ``swarmd`` is ``python -m swarmd.cli``; the control
-socket and the records go to temporary paths (the namespaces share one filesystem); and the
-clock runs TIME_SCALE times faster (SWARMD_TICK_TIME_SCALE / _ANCHOR) to keep the test short.
+Each swarmd service is started as the compose file starts it: the image's ENTRYPOINT plus the
+service's ``command``, container paths mapped to the repository through the service's bind
+mounts (its ``working_dir`` too), the image's ENV plus the service's ``environment``
+(``${SWARMD_START_AT}`` given the swarm-wide start). The only test-side differences: ``swarmd``
+is ``python -m swarmd.cli``; the control socket and the records go to temporary paths (the
+namespaces share one filesystem); and the clock runs TIME_SCALE times faster
+(SWARMD_TICK_TIME_SCALE / _ANCHOR for the daemons, ``--time-scale`` / ``--time-anchor`` for the
+sim-autopilots) to keep the test short. The Zenoh router service runs ``zenohd -c FILE`` in the
+eclipse/zenoh image; no zenohd is installed here, so the test opens a Python Zenoh session in
+router mode from the same FILE instead (as tests/integration/test_zenoh.py does).
 """
 
 from __future__ import annotations
