@@ -367,6 +367,26 @@ class Codec:
         )
 
 
+def peek(frame: bytes) -> GammaMessage | None:
+    """The fields of a swarmd frame WITHOUT any check (no tag, range or roster), or None.
+
+    For transports that carry the frame inside a message of their own (ROS) and fill that
+    message's fields from it; the receiving daemon still decodes the frame with its Codec.
+    """
+    if len(frame) < HEADER_SIZE:
+        return None
+    magic, _v, _f, mode, slen, mlen, _r, epoch, seq, sent_at, gamma, gamma_dot = \
+        _HEADER.unpack_from(frame)
+    if magic != MAGIC or len(frame) < HEADER_SIZE + slen + mlen:
+        return None
+    try:
+        sender = frame[HEADER_SIZE:HEADER_SIZE + slen].decode()
+        mission = frame[HEADER_SIZE + slen:HEADER_SIZE + slen + mlen].decode()
+    except UnicodeDecodeError:
+        return None
+    return GammaMessage(sender, mission, epoch, seq, sent_at, gamma, gamma_dot, mode)
+
+
 def load_key(path: str | os.PathLike[str]) -> bytes:
     """The swarm key stored in the file at ``path``.
 

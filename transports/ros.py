@@ -45,7 +45,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import struct
 import threading
 import time
 from collections.abc import Callable, Coroutine
@@ -58,7 +57,7 @@ from swarmd.core.modes import ExitCode, Mode
 from swarmd.errors import ConfigError, TransportError, WireError
 from swarmd.transports.base import QueuedTransport, TransportContext, single, split_url
 from swarmd.transports.ros_node import ensure_node, master_of
-from swarmd.wire import HEADER_SIZE, MAGIC, MAX_FRAME, Codec, GammaMessage
+from swarmd.wire import MAX_FRAME, Codec, GammaMessage, peek
 
 __all__ = ["RosTransport", "parse_frame_header"]
 
@@ -73,27 +72,9 @@ SRV_TYPE = "swarmd_msgs/ConsensusCommand"
 SERVICE_TIMEOUT_S = 5.0
 _NAME_RE_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_/")
 
-# The fixed header of a swarmd v1 frame (swarmd/wire.py: magic, version, flags, mode,
-# sender_len, mission_len, reserved, epoch, seq, sent_at, gamma, gamma_dot), then the ids.
-# tests/unit/test_ros_msgs.py checks it against Codec.encode.
-_WIRE_HEADER = struct.Struct("<2sBBBBBBQQddd")
-assert _WIRE_HEADER.size == HEADER_SIZE
-
-
 def parse_frame_header(frame: bytes) -> GammaMessage | None:
     """The fields of a swarmd frame without checking its tag, or None if it is not one."""
-    if len(frame) < HEADER_SIZE:
-        return None
-    magic, _v, _f, mode, slen, mlen, _r, epoch, seq, sent_at, gamma, gamma_dot = \
-        _WIRE_HEADER.unpack_from(frame)
-    if magic != MAGIC or len(frame) < HEADER_SIZE + slen + mlen:
-        return None
-    try:
-        sender = frame[HEADER_SIZE:HEADER_SIZE + slen].decode()
-        mission = frame[HEADER_SIZE + slen:HEADER_SIZE + slen + mlen].decode()
-    except UnicodeDecodeError:
-        return None
-    return GammaMessage(sender, mission, epoch, seq, sent_at, gamma, gamma_dot, mode)
+    return peek(frame)
 
 
 def _topic(value: str, what: str, url: str) -> str:

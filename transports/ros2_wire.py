@@ -56,7 +56,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from swarmd.wire import HEADER_SIZE, MAGIC, GammaMessage
+from swarmd.wire import GammaMessage, peek
 
 __all__ = [
     "ATTACHMENT_SIZE",
@@ -397,23 +397,6 @@ def decode_gamma(data: bytes) -> GammaFields:
         raise WireFormatError(f"bad CDR payload: {exc}") from None
 
 
-# the fixed header of a swarmd v1 frame (swarmd/wire.py): magic, version, flags, mode,
-# sender_len, mission_len, reserved, epoch, seq, sent_at, gamma, gamma_dot; then the ids
-_FRAME_HEADER = struct.Struct("<2sBBBBBBQQddd")
-assert _FRAME_HEADER.size == HEADER_SIZE
-
-
 def frame_fields(frame: bytes) -> GammaMessage | None:
     """The fields of a swarmd frame, unchecked (no tag check), or None if it is not one."""
-    if len(frame) < HEADER_SIZE:
-        return None
-    magic, _v, _f, mode, slen, mlen, _r, epoch, seq, sent_at, gamma, gamma_dot = \
-        _FRAME_HEADER.unpack_from(frame)
-    if magic != MAGIC or len(frame) < HEADER_SIZE + slen + mlen:
-        return None
-    try:
-        sender = frame[HEADER_SIZE:HEADER_SIZE + slen].decode()
-        mission = frame[HEADER_SIZE + slen:HEADER_SIZE + slen + mlen].decode()
-    except UnicodeDecodeError:
-        return None
-    return GammaMessage(sender, mission, epoch, seq, sent_at, gamma, gamma_dot, mode)
+    return peek(frame)

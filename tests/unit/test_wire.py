@@ -341,3 +341,14 @@ def test_load_key_refuses_missing_files_and_directories(tmp_path: Path) -> None:
     os.chmod(tmp_path, 0o700)
     with pytest.raises(ConfigError, match="regular file"):
         load_key(tmp_path)
+
+
+def test_peek_reads_fields_without_checking() -> None:
+    """peek() returns a frame's fields with no tag or roster check, and None for non-frames."""
+    from swarmd.wire import peek
+
+    msg = GammaMessage("drone1", "m", 7, 9, 1.5, 2.5, 0.5, 2)
+    signed = Codec("drone1", "m", key=b"k" * 32).encode(msg)
+    assert peek(signed) == msg
+    assert peek(signed[:50]) is None  # the header is whole, the ids are cut
+    assert peek(b"\x00" * 60) is None
