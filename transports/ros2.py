@@ -54,6 +54,7 @@ from swarmd.wire import Codec, GammaMessage
 
 from . import ros2_wire as rw
 from .base import DEFAULT_QUEUE_SIZE, QueuedTransport, TransportContext, single, split_url
+from .zenoh import close_session
 from .zenoh_config import ZenohOptions, session_config
 from .zenoh_config import parse_url as parse_zenoh_url
 
@@ -62,7 +63,6 @@ __all__ = ["DEFAULT_TOPIC", "Ros2Options", "Ros2Transport", "parse_url"]
 log = structlog.get_logger("swarmd.transports.ros2")
 
 DEFAULT_TOPIC = "/swarmd/gamma"
-CLOSE_TIMEOUT_S = 5.0
 _ZENOH_KEYS = frozenset({"mode", "listen", "connect", "multicast", "gossip", "config"})
 _KEYS = _ZENOH_KEYS | {"domain", "namespace", "node"}
 _NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
@@ -226,18 +226,7 @@ class Ros2Transport(QueuedTransport):
         entities, self._entities = self._entities, []
         if session is None:
             return
-
-        def close() -> None:
-            for entity in reversed(entities):
-                with contextlib.suppress(Exception):
-                    entity.undeclare()
-            session.close()
-
-        try:
-            async with asyncio.timeout(CLOSE_TIMEOUT_S):
-                await asyncio.to_thread(close)
-        except (TimeoutError, zenoh.ZError) as exc:
-            log.warning("ros2_close_failed", error=str(exc) or type(exc).__name__)
+        await close_session(session, entities, "ros2_close_failed")
 
     # -- sending ---------------------------------------------------------------------------------
 

@@ -54,6 +54,26 @@ PeerListener = Callable[[str, bool], None]
 ControlHandler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
 
+async def close_session(session: Any, entities: list[Any], event: str) -> None:
+    """Undeclare ``entities`` (newest first) and close ``session`` off the loop, bounded.
+
+    Zenoh's close blocks while it tears links down, so it runs in a thread under
+    :data:`CLOSE_TIMEOUT_S`; a failure is logged as ``event`` and never raised.
+    """
+
+    def close() -> None:
+        for entity in reversed(entities):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        session.close()
+
+    try:
+        async with asyncio.timeout(CLOSE_TIMEOUT_S):
+            await asyncio.to_thread(close)
+    except (TimeoutError, zenoh.ZError) as exc:
+        log.warning(event, error=str(exc) or type(exc).__name__)
+
+
 def _last_chunk(key: str) -> str:
     return key.rpartition("/")[2]
 
@@ -174,18 +194,7 @@ class ZenohTransport(QueuedTransport):
             self._inbox.clear()
         if session is None:
             return
-
-        def close() -> None:
-            for entity in reversed(entities):
-                with contextlib.suppress(Exception):
-                    entity.undeclare()
-            session.close()
-
-        try:
-            async with asyncio.timeout(CLOSE_TIMEOUT_S):
-                await asyncio.to_thread(close)
-        except (TimeoutError, zenoh.ZError) as exc:
-            log.warning("zenoh_close_failed", error=str(exc) or type(exc).__name__)
+        await close_session(session, entities, "zenoh_close_failed")
 
     # -- sending ---------------------------------------------------------------------------------
 
