@@ -54,8 +54,8 @@ from swarmd.wire import Codec, GammaMessage
 
 from . import ros2_wire as rw
 from .base import DEFAULT_QUEUE_SIZE, QueuedTransport, TransportContext, single, split_url
-from .zenoh import close_session
-from .zenoh_config import ZenohOptions, session_config
+from .zenoh import close_session, open_session
+from .zenoh_config import ZenohOptions
 from .zenoh_config import parse_url as parse_zenoh_url
 
 __all__ = ["DEFAULT_TOPIC", "Ros2Options", "Ros2Transport", "parse_url"]
@@ -183,15 +183,11 @@ class Ros2Transport(QueuedTransport):
     # -- opening and closing ---------------------------------------------------------------------
 
     async def _open(self) -> None:
+        self._session = await open_session(self.options.zenoh, "ros2")
         try:
-            config = session_config(self.options.zenoh, zenoh)
-        except ConfigError as exc:
-            raise TransportError(str(exc)) from None
-        try:
-            self._session = await asyncio.to_thread(zenoh.open, config)
             await asyncio.to_thread(self._declare)
         except zenoh.ZError as exc:
-            raise TransportError(f"ros2: cannot open the Zenoh session: {exc}") from None
+            raise TransportError(f"ros2: cannot declare on the Zenoh session: {exc}") from None
 
     def _declare(self) -> None:
         o = self.options

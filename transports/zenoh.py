@@ -54,6 +54,21 @@ PeerListener = Callable[[str, bool], None]
 ControlHandler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
 
+async def open_session(options: ZenohOptions, what: str) -> Any:
+    """A Zenoh session for ``options`` (loopback-only defaults), opened off the loop.
+
+    TransportError, naming ``what``, when the config is invalid or the session cannot open.
+    """
+    try:
+        config = session_config(options, zenoh)
+    except ConfigError as exc:
+        raise TransportError(str(exc)) from None
+    try:
+        return await asyncio.to_thread(zenoh.open, config)
+    except zenoh.ZError as exc:
+        raise TransportError(f"{what}: cannot open the Zenoh session: {exc}") from None
+
+
 async def close_session(session: Any, entities: list[Any], event: str) -> None:
     """Undeclare ``entities`` (newest first) and close ``session`` off the loop, bounded.
 
@@ -145,15 +160,11 @@ class ZenohTransport(QueuedTransport):
     # -- opening and closing ---------------------------------------------------------------------
 
     async def _open(self) -> None:
+        self._session = await open_session(self.options, "zenoh")
         try:
-            config = session_config(self.options, zenoh)
-        except ConfigError as exc:
-            raise TransportError(str(exc)) from None
-        try:
-            self._session = await asyncio.to_thread(zenoh.open, config)
             await asyncio.to_thread(self._declare)
         except zenoh.ZError as exc:
-            raise TransportError(f"zenoh: cannot open the session: {exc}") from None
+            raise TransportError(f"zenoh: cannot declare on the session: {exc}") from None
 
     def _declare(self) -> None:
         """Declare everything (in a worker thread: Zenoh calls may wait on the network)."""
