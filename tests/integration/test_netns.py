@@ -52,7 +52,9 @@ pytestmark = [
 ]
 
 PREFIX = "swt-"
-TIME_SCALE = 5.0
+# 3, not 5: the expiry (0.5 s of mission time) is only 0.5 / TIME_SCALE s of real time, and a
+# loaded 2-core CI machine stalled a daemon long enough at 5 to lapse a healthy link once
+TIME_SCALE = 3.0
 START_IN_S = 5.0  # real seconds from launch to the swarm-wide start
 CUT_AT_S = 15.0  # mission time (scaled s) at which the victim's link goes down
 VICTIM = "drone3"
@@ -342,8 +344,13 @@ def test_compose_swarm_in_namespaces_survives_a_cut_link(transport: str,
             continue
         events = [(t / 1e9, m) for ch, t, m in msgs if ch == "/neighbours" and m["peer"] == VICTIM]
         table = [(t, m) for t, m in events if m["event"] in ("join", "expire")]
-        assert [m["event"] for _, m in table] == ["join", "expire"], (d, events)
-        t_exp = table[1][0]
+        # before the cut the victim was a neighbour (a lapse under load must have rejoined);
+        # after it: exactly one expire, within expiry + a tick, and never a join again
+        before = [m["event"] for t, m in table if t < cut_wall]
+        after = [(t, m["event"]) for t, m in table if t >= cut_wall]
+        assert before and before[0] == "join" and before[-1] == "join", (d, events)
+        assert [e for _, e in after] == ["expire"], (d, events)
+        t_exp = after[0][0]
         assert 0.0 < t_exp - cut_wall < EXPIRY_S + 0.2 * TIME_SCALE, (d, t_exp - cut_wall)
         alive = [(t, m["event"]) for t, m in events if m["event"] in ("alive", "gone")]
         if lease_s is None:
