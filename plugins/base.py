@@ -23,9 +23,11 @@ through the entry-point group ``swarmd.plugins``. An implementer writes one clas
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable, Mapping
+import math
+from collections.abc import AsyncIterator, Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol, Self, runtime_checkable
+from urllib.parse import parse_qs, urlsplit
 
 from swarmd.clock import Clock
 from swarmd.core.safety import Fence
@@ -123,6 +125,64 @@ class Vehicle(Protocol):
     def mission_started(self, t_mono: float) -> None: ...
 
     def control(self, request: Mapping[str, Any]) -> dict[str, Any]: ...
+
+
+class PluginQuery:
+    """A plugin URL split, with its query checked against the keys the plugin knows.
+
+    Every error is an UnknownPluginError that names the URL and the key; the last value of a
+    repeated key wins (except through :meth:`all`).
+    """
+
+    def __init__(self, url: str, keys: Collection[str]) -> None:
+        self.url = url
+        self.parts = urlsplit(url)
+        self.scheme = self.parts.scheme.lower()
+        self.q = parse_qs(self.parts.query, keep_blank_values=True)
+        unknown = sorted(set(self.q) - set(keys))
+        if unknown:
+            raise UnknownPluginError(f"{url}: unknown {self.scheme}:// option(s) "
+                                     f"{', '.join(unknown)} (known: {', '.join(sorted(keys))})")
+
+    def __contains__(self, key: object) -> bool:
+        return key in self.q
+
+    def last(self, key: str) -> str | None:
+        return self.q[key][-1] if key in self.q else None
+
+    def all(self, key: str) -> list[str]:
+        return list(self.q.get(key, []))
+
+    def text(self, key: str, default: str) -> str:
+        v = self.last(key)
+        return default if v is None else v
+
+    def num(self, key: str, default: float, lo: float = -math.inf, hi: float = math.inf
+            ) -> float:
+        v = self.last(key)
+        if v is None:
+            return default
+        try:
+            f = float(v)
+        except ValueError:
+            raise UnknownPluginError(f"{self.url}: {key}={v!r} is not a number") from None
+        if not (math.isfinite(f) and lo <= f <= hi):
+            raise UnknownPluginError(f"{self.url}: {key} must be within {lo}..{hi}, got {f}")
+        return f
+
+    def integer(self, key: str, default: int) -> int:
+        f = self.num(key, default)
+        if f != int(f):
+            raise UnknownPluginError(f"{self.url}: {key}={self.last(key)!r} is not an integer")
+        return int(f)
+
+    def flag(self, key: str, default: bool = False) -> bool:
+        v = self.text(key, "true" if default else "false").lower()
+        if v in ("1", "true", "yes", "on"):
+            return True
+        if v in ("0", "false", "no", "off"):
+            return False
+        raise UnknownPluginError(f"{self.url}: {key}={v!r}: expected true or false")
 
 
 def open_vehicle(url: str, context: VehicleContext) -> Vehicle:

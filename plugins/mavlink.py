@@ -44,7 +44,6 @@ import math
 import time
 from collections.abc import AsyncIterator, Callable, Mapping
 from typing import Any, Self
-from urllib.parse import parse_qs, urlsplit
 
 import structlog
 from pymavlink.dialects.v20 import ardupilotmega as mav
@@ -52,7 +51,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from swarmd.core.safety import bound_setpoint
 from swarmd.core.trajectory import enu_to_ned, enu_to_ned_vel
 from swarmd.errors import UnknownPluginError
-from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
+from swarmd.plugins.base import PluginQuery, Pose, Setpoint, VehicleContext, VehicleState
 from swarmd.plugins.mavlink_io import Link, SerialLink, TcpClientLink, UdpLink
 from swarmd.plugins.mavlink_proto import (
     ARDUPILOT,
@@ -95,15 +94,6 @@ AIRBORNE_M = 0.3  # ArduPilot: above this height (local frame, up) the vehicle c
 
 class ProcedureError(Exception):
     """A step of entering external control failed; the message says which and why."""
-
-
-def _bool(url: str, key: str, text: str) -> bool:
-    t = text.lower()
-    if t in ("1", "true", "yes", "on"):
-        return True
-    if t in ("0", "false", "no", "off"):
-        return False
-    raise UnknownPluginError(f"{url}: {key}={text!r}: expected true or false")
 
 
 def _hostport(url: str, key: str, text: str) -> tuple[str, int]:
@@ -218,31 +208,9 @@ class MavlinkVehicle:
     # ----------------------------------------------------------------- construction
     @classmethod
     def from_url(cls, url: str, context: VehicleContext) -> Self:
-        parts = urlsplit(url)
-        scheme = parts.scheme.lower()
-        q = parse_qs(parts.query, keep_blank_values=True)
-        unknown = sorted(set(q) - _KEYS)
-        if unknown:
-            raise UnknownPluginError(f"{url}: unknown {scheme}:// option(s) "
-                                     f"{', '.join(unknown)} (known: {', '.join(sorted(_KEYS))})")
-
-        def last(key: str) -> str | None:
-            return q[key][-1] if key in q else None
-
-        def num(key: str, default: float) -> float:
-            v = last(key)
-            if v is None:
-                return default
-            try:
-                return float(v)
-            except ValueError:
-                raise UnknownPluginError(f"{url}: {key}={v!r} is not a number") from None
-
-        def integer(key: str, default: int) -> int:
-            v = num(key, default)
-            if v != int(v):
-                raise UnknownPluginError(f"{url}: {key}={last(key)!r} is not an integer")
-            return int(v)
+        q = PluginQuery(url, _KEYS)
+        parts, scheme = q.parts, q.scheme
+        last, num, integer = q.last, q.num, q.integer
 
         key = None
         if (kp := last("signing_key")) is not None:
@@ -281,7 +249,7 @@ class MavlinkVehicle:
         else:
             raise UnknownPluginError(f"{url}: not a MAVLink URL")
         disturb = []
-        for text in q.get("disturb", []):
+        for text in q.all("disturb"):
             kind, _, rest = text.partition(":")
             start, _, arg = rest.partition(":")
             try:
@@ -300,8 +268,7 @@ class MavlinkVehicle:
                    autopilot_sysid=integer("autopilot_sysid", 0),
                    autopilot_compid=integer("autopilot_compid", mav.MAV_COMP_ID_AUTOPILOT1),
                    offboard=(last("offboard") or "off").lower(),
-                   arm=_bool(url, "arm", last("arm") or "false"),
-                   takeoff=_bool(url, "takeoff", last("takeoff") or "false"),
+                   arm=q.flag("arm"), takeoff=q.flag("takeoff"),
                    land_at_end=(last("land_at_end") or "hold").lower(),
                    rate=num("rate", 50.0), stream_rate=num("stream_rate", 20.0),
                    heartbeat_timeout=num("heartbeat_timeout", 3.0), signing_key=key,

@@ -38,7 +38,6 @@ import struct
 import time
 from collections.abc import AsyncIterator, Mapping
 from typing import Any, Self
-from urllib.parse import parse_qs, urlsplit
 
 import rospy
 import structlog
@@ -46,7 +45,7 @@ import structlog
 from swarmd import rosmsg
 from swarmd.core.trajectory import enu_to_ned, enu_to_ned_vel
 from swarmd.errors import TransportError, UnknownPluginError
-from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
+from swarmd.plugins.base import PluginQuery, Pose, Setpoint, VehicleContext, VehicleState
 from swarmd.plugins.mocap import MocapSource, yaw_of
 from swarmd.transports.ros_node import ensure_node, master_of
 
@@ -118,30 +117,8 @@ class MavrosVehicle:
 
     @classmethod
     def from_url(cls, url: str, context: VehicleContext) -> Self:
-        parts = urlsplit(url)
-        q = parse_qs(parts.query, keep_blank_values=True)
-        unknown = sorted(set(q) - _KEYS)
-        if unknown:
-            raise UnknownPluginError(f"{url}: unknown mavros:// option(s) {', '.join(unknown)} "
-                                     f"(known: {', '.join(sorted(_KEYS))})")
-
-        def text(key: str, default: str) -> str:
-            return q[key][-1] if key in q else default
-
-        def num(key: str, default: float, lo: float, hi: float) -> float:
-            try:
-                v = float(text(key, str(default)))
-            except ValueError:
-                raise UnknownPluginError(f"{url}: {key} is not a number") from None
-            if not (math.isfinite(v) and lo <= v <= hi):
-                raise UnknownPluginError(f"{url}: {key} must be within {lo}..{hi}, got {v}")
-            return v
-
-        def flag(key: str) -> bool:
-            v = text(key, "false").lower()
-            if v not in ("0", "1", "true", "false"):
-                raise UnknownPluginError(f"{url}: {key} must be true or false, got {v!r}")
-            return v in ("1", "true")
+        q = PluginQuery(url, _KEYS)
+        text, num, flag = q.text, q.num, q.flag
 
         offboard = text("offboard", "off")
         if offboard not in ("off", "px4"):
@@ -152,7 +129,7 @@ class MavrosVehicle:
         land = text("land_at_end", "hold")
         if land not in END_MODES:
             raise UnknownPluginError(f"{url}: land_at_end must be hold, land or none")
-        pose = q["pose"][-1] if "pose" in q else None
+        pose = q.last("pose")
         if pose is not None and not pose.startswith("/"):
             raise UnknownPluginError(f"{url}: pose must be a topic such as /mocap_node/uav1/pose")
         vision = flag("vision")
@@ -162,7 +139,7 @@ class MavrosVehicle:
             master = master_of(url)
         except Exception as exc:
             raise UnknownPluginError(str(exc)) from None
-        ns = "/" + (parts.path.strip("/") or "mavros")
+        ns = "/" + (q.parts.path.strip("/") or "mavros")
         return cls(context, master_uri=master, ns=ns,
                    node=text("name", f"swarmd_{context.drone_id}"),
                    ip=text("ip", "127.0.0.1"), offboard=offboard, arm=arm,

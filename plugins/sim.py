@@ -17,12 +17,11 @@ import math
 import random
 from collections.abc import AsyncIterator, Mapping
 from typing import Any, Self
-from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
 from swarmd.errors import UnknownPluginError
-from swarmd.plugins.base import Pose, Setpoint, VehicleContext, VehicleState
+from swarmd.plugins.base import PluginQuery, Pose, Setpoint, VehicleContext, VehicleState
 from swarmd.sim.vehicle import (
     Disturbance,
     DisturbanceDriver,
@@ -80,21 +79,8 @@ class SimVehicle:
 
     @classmethod
     def from_url(cls, url: str, context: VehicleContext) -> Self:
-        parts = urlsplit(url)
-        q = parse_qs(parts.query, keep_blank_values=True)
-        unknown = sorted(set(q) - _KEYS)
-        if unknown:
-            raise UnknownPluginError(f"{url}: unknown sim:// option(s) {', '.join(unknown)} "
-                                     f"(known: {', '.join(sorted(_KEYS))})")
-
-        def num(key: str, default: float) -> float:
-            if key not in q:
-                return default
-            try:
-                return float(q[key][-1])
-            except ValueError:
-                raise UnknownPluginError(f"{url}: {key}={q[key][-1]!r} is not a number") from None
-
+        q = PluginQuery(url, _KEYS)
+        num = q.num
         d = VehicleParams()
         try:
             params = VehicleParams(kp=num("kp", d.kp), tau_v=num("tau", d.tau_v),
@@ -102,7 +88,7 @@ class SimVehicle:
         except ValueError as exc:
             raise UnknownPluginError(f"{url}: {exc}") from exc
         try:
-            dists = [parse_disturbance(t) for t in q.get("disturb", [])]
+            dists = [parse_disturbance(t) for t in q.all("disturb")]
         except ValueError as exc:
             raise UnknownPluginError(f"{url}: {exc}") from exc
         return cls(context, rate=num("rate", 50.0), noise=num("noise", 0.0),
